@@ -1,0 +1,1 @@
+"""s2d_jax.models"""
