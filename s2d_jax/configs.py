@@ -41,6 +41,8 @@ class SceneConfig:
     max_building_height: float = 60.0
     num_landmarks: int = 20  # landmark objects placed at block corners
     landmark_distractor_frac: float = 0.5
+    setback: float = 1.0  # m, every box keeps this gap to its block (and quadrant) edges
+    empty_lot_frac: float = 0.15  # probability that a building lot stays empty
 
     @property
     def pitch(self) -> float:
@@ -56,6 +58,7 @@ class CameraConfig:
     fov_deg: float = 90.0  # horizontal field of view
     pitch_deg: float = 0.0  # positive looks down
     d_sens: float = 100.0  # m, sensor range; depth >= d_sens means no return
+    object_chunk: int = 8  # ray caster: boxes tested per scan step (speed knob only)
 
 
 @dataclass(frozen=True)
@@ -73,11 +76,20 @@ class UAVConfig:
 
     mass: float = 1.5  # kg
     arm: float = 0.2  # m, rotor arm length
-    physics_dt: float = 0.02  # s, MJX timestep
-    substeps: int = 60  # physics steps per action
+    physics_dt: float = 0.05  # s, MJX timestep (20 Hz physics and control)
+    substeps: int = 44  # physics steps per action (2.2 s of flight)
     yaw_torque_coeff: float = 0.016  # rotor drag torque per newton of thrust
     max_thrust: float = 15.0  # N per rotor
     max_speed: float = 8.0  # m/s, velocity command saturation
+    inertia_xy: float = 0.015  # kg m², roll/pitch principal inertia
+    inertia_z: float = 0.027  # kg m², yaw principal inertia
+    pos_gain: float = 3.2  # 1/s, linear region of the square-root position law
+    max_accel: float = 9.5  # m/s², acceleration the position law plans with
+    vel_gain: float = 9.7  # 1/s, velocity-loop gain (desired acceleration per m/s)
+    max_tilt_deg: float = 50.0  # tilt limit of the commanded thrust vector
+    att_freq: float = 20.6  # rad/s, roll/pitch loop natural frequency
+    yaw_freq: float = 7.4  # rad/s, yaw loop natural frequency
+    att_damping: float = 0.55  # damping ratio of the attitude loops
 
 
 @dataclass(frozen=True)
@@ -151,6 +163,10 @@ class ModelConfig:
     sparse_grounding: bool = True
     loc: bool = True
     compute_dtype: str = "float32"  # "float32" | "bfloat16"
+    cnn_width: int = 16  # channels of the first conv of the vision encoder (then 2x, 2x)
+    lm_dim: int = 64  # width of the structured-prompt encoder LMEnc
+    lm_layers: int = 1
+    frontier_bearing_deg: float = 30.0  # left/right motion primitives of the topology graph
 
 
 # ----------------------------------------------------------------------------- training
@@ -181,6 +197,9 @@ class ClipConfig:
     batch: int = 128
     lr: float = 3e-3
     temperature: float = 0.07
+    image_width: int = 16  # channels of the first conv layer of ψ_I
+    text_width: int = 64  # token width of ψ_T
+    min_pixels: int = 4  # an object is "visible" in a training view from this many pixels
 
 
 @dataclass(frozen=True)
@@ -189,6 +208,7 @@ class BCConfig:
     batch: int = 32
     lr: float = 1e-3
     dagger_beta: float = 0.0  # prob. of executing the policy's action instead of the expert's
+    horizon: int = 0  # rollout length for BC (0: env.max_steps); expert episodes end earlier
 
 
 @dataclass(frozen=True)
@@ -204,6 +224,7 @@ class GRPOConfig:
     eps_adv: float = 1e-6
     gamma: float = 1.0
     max_grad_norm: float = 1.0
+    horizon: int = 0  # training rollout length (0: env.max_steps); evaluation always uses max_steps
 
 
 @dataclass(frozen=True)
@@ -221,6 +242,8 @@ class TrainConfig:
     bc: BCConfig = field(default_factory=BCConfig)
     grpo: GRPOConfig = field(default_factory=GRPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    reward: RewardParams = field(default_factory=RewardParams)
+    reward_window: int = 8  # w: revisit window and deviation-counter cap
     log_every: int = 10
     checkpoint_every: int = 50
 
@@ -304,8 +327,10 @@ def preset(name: str) -> TrainConfig:
 
 def _coerce(value, annotation, key: str):
     """Coerce a (possibly string) value to the field's declared scalar type."""
-    ann = annotation if not isinstance(annotation, str) else annotation
+    ann = annotation
     origin = typing.get_origin(ann)
+    if float in typing.get_args(ann):  # traced knobs: ``jnp.ndarray | float``
+        ann, origin = float, None
     if isinstance(value, str):
         text = value
         if ann in (bool, "bool"):
@@ -320,7 +345,8 @@ def _coerce(value, annotation, key: str):
             if ann in (float, "float"):
                 return float(text)
         except ValueError:
-            raise ValueError(f"config key {key!r}: expected {ann}, got {text!r}") from None
+            raise ValueError(f"config key {key!r}: expected {getattr(ann, '__name__', ann)}, "
+                             f"got {text!r}") from None
         if origin is tuple or ann in ("tuple[str, ...]",):
             return tuple(s for s in text.split(",") if s)
         return text

@@ -1,0 +1,33 @@
+"""Simulator side: registry of navigation environments.
+
+``make("openfly-synth")`` and ``make("aerialvln-synth")`` build a
+:class:`~s2d_jax.envs.nav_env.NavEnv` with the benchmark's action preset,
+step limit and metric protocol; ``config_overrides`` takes dotted keys of
+:class:`~s2d_jax.configs.EnvConfig` (``{"camera.width": 64, "dynamics": "mjx"}``).
+"""
+
+from __future__ import annotations
+
+from s2d_jax.configs import AERIALVLN_ENV, OPENFLY_ENV, EnvConfig, apply_overrides
+
+ENV_CONFIGS: dict[str, EnvConfig] = {
+    "openfly-synth": OPENFLY_ENV,
+    "aerialvln-synth": AERIALVLN_ENV,
+}
+
+
+def make_config(name: str, config_overrides: dict | None = None) -> EnvConfig:
+    """The registered env config with overrides applied (clear errors on bad keys)."""
+    if name not in ENV_CONFIGS:
+        raise ValueError(f"unknown env name {name!r}; expected one of {sorted(ENV_CONFIGS)}")
+    return apply_overrides(ENV_CONFIGS[name], config_overrides)
+
+
+def make(name: str, config_overrides: dict | None = None):
+    """Build the registered environment ``name`` (see module docstring)."""
+    from s2d_jax.envs.nav_env import NavEnv
+
+    return NavEnv(make_config(name, config_overrides))
+
+
+__all__ = ["ENV_CONFIGS", "make", "make_config"]

@@ -1,0 +1,68 @@
+"""Orbax checkpoints of training state (params, optimiser state, RNG, counters).
+
+Each stage writes into its own directory with a ``CheckpointManager``; writes
+are atomic (orbax finalises a step directory only when it is complete), so a
+run killed at any moment resumes from its last finished checkpoint. Every
+checkpoint carries the JSON of the configuration that produced it, and a
+restore under another configuration stops with one clear message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class Checkpointer:
+    """Thin wrapper over ``ocp.CheckpointManager`` for one training stage."""
+
+    def __init__(self, directory: str, config_json: dict, max_to_keep: int = 2):
+        self.directory = os.path.abspath(directory)
+        self._config = json.loads(json.dumps(config_json))
+        self._mngr = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+
+    def latest_step(self) -> int | None:
+        return self._mngr.latest_step()
+
+    def save(self, step: int, state: Any, extra: dict | None = None) -> None:
+        meta = {"config": self._config, "extra": extra or {}}
+        self._mngr.save(int(step), args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+        self._mngr.wait_until_finished()
+
+    def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
+        """Restore the state saved at ``step`` (default latest) into the structure of ``like``."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise ValueError(f"no checkpoint found in {self.directory}")
+        meta = self._mngr.restore(step, args=ocp.args.Composite(
+            meta=ocp.args.JsonRestore()))["meta"]
+        if meta.get("config") != self._config:
+            diff = _first_difference(meta.get("config"), self._config)
+            raise ValueError(f"checkpoint {self.directory} (step {step}) was written by another "
+                             f"configuration: {diff}")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            restored = self._mngr.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract)))["state"]
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"checkpoint {self.directory} (step {step}) does not match the "
+                             f"expected state structure: {str(err).splitlines()[0]}") from None
+        return restored, meta.get("extra", {})
+
+    def close(self) -> None:
+        self._mngr.close()
+
+
+def _first_difference(a, b, path: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+    return f"key {path!r}: saved {a!r}, current {b!r}"

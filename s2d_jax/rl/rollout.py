@@ -1,0 +1,178 @@
+"""Batched rollouts with ``lax.scan`` over time and ``vmap`` over environments.
+
+An *agent* is a triple of pure functions over a batch of envs:
+
+* ``init(state) -> carry`` from the batched reset state,
+* ``act(carry, state, key) -> (carry, Act)`` choosing one action per env.
+
+Learned agents read ``state.obs`` only; the expert (used for behaviour cloning
+and as a baseline) reads the privileged pose in ``state.info``, as a
+simulator-side oracle may. ``unroll`` drives any agent for a fixed number of
+steps and returns time-major :class:`Transition` s ``[T, B, ...]``; steps
+taken after an episode ended are masked out (``mask``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from s2d_jax.envs import actions, tasks
+from s2d_jax.envs.types import Episode, Observation
+
+
+class Act(NamedTuple):
+    action: jnp.ndarray  # [B] int32 executed action
+    logits: jnp.ndarray  # [B, A] policy logits (zeros for scripted agents)
+    label: jnp.ndarray  # [B] int32 expert label (== action for non-expert agents)
+    aux: dict = {}  # policy internals for inspection (α, key frames, LOC, prompt)
+
+
+class Agent(NamedTuple):
+    init: Callable[[Any], Any]
+    act: Callable[[Any, Any, jax.Array], tuple[Any, Act]]
+
+
+class Transition(NamedTuple):
+    """One time step for a batch; after ``unroll`` every leaf is ``[T, B, ...]``."""
+
+    obs: Observation  # observation the action was chosen on
+    action: jnp.ndarray  # [B] int32
+    label: jnp.ndarray  # [B] int32 expert label
+    logits: jnp.ndarray  # [B, A]
+    mask: jnp.ndarray  # [B] bool, the env was live when the action was taken
+    env_reward: jnp.ndarray  # [B] simulator-side r_prog + r_goal
+    pose: jnp.ndarray  # [B, 4] true pose after the action
+    dist: jnp.ndarray  # [B] distance to goal after the action
+    extras: dict  # reward terms etc. from ``step_hook``
+    aux: dict  # the agent's ``Act.aux``
+
+
+class Rollout(NamedTuple):
+    transitions: Transition  # [T, B, ...]
+    start_pose: jnp.ndarray  # [B, 4]
+    final_state: Any  # batched env state after T steps
+    num_steps: jnp.ndarray  # [B] int32 actions taken
+
+
+def repeat_episodes(episodes: Episode, m: int) -> Episode:
+    """[G, ...] -> [G·M, ...]: each episode repeated M times consecutively (one group)."""
+    return jax.tree.map(lambda x: jnp.repeat(x, m, axis=0), episodes)
+
+
+def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
+           step_hook: Callable | None = None, hook_carry0: Any = None) -> Rollout:
+    """Drive ``agent`` in the batched ``env`` for ``num_steps`` steps.
+
+    ``step_hook(hook_carry, state, act, next_state) -> (hook_carry, extras)``
+    runs after each env step (the composite reward lives there).
+    """
+    step_fn = jax.vmap(env.step)
+
+    def body(carry, key_t):
+        agent_carry, hook_carry, state = carry
+        agent_carry, act = agent.act(agent_carry, state, key_t)
+        next_state = step_fn(state, act.action)
+        extras = {}
+        if step_hook is not None:
+            hook_carry, extras = step_hook(hook_carry, state, act, next_state)
+        tr = Transition(obs=state.obs, action=act.action, label=act.label, logits=act.logits,
+                        mask=state.done < 0.5, env_reward=next_state.reward,
+                        pose=next_state.info["pose"], dist=next_state.info["dist"],
+                        extras=extras, aux=act.aux)
+        return (agent_carry, hook_carry, next_state), tr
+
+    keys = jax.random.split(key, num_steps)
+    (_, _, final), trs = jax.lax.scan(body, (agent.init(state0), hook_carry0, state0), keys)
+    return Rollout(trs, state0.info["pose"], final, final.info["step"])
+
+
+def positions(rollout: Rollout) -> jnp.ndarray:
+    """[B, T+1, 3] start then the position after each action (for ``episode_metrics``)."""
+    start = rollout.start_pose[None, :, :3]
+    path = jnp.concatenate([start, rollout.transitions.pose[..., :3]], axis=0)
+    return jnp.swapaxes(path, 0, 1)
+
+
+# ----------------------------------------------------------------------------- agents
+
+
+def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None = None,
+                 beta: float = 0.0) -> Agent:
+    """The S2D policy as an agent.
+
+    mode ``"sample"`` draws from π, ``"greedy"`` takes argmax (evaluation).
+    With ``expert_preset`` the expert runs beside the policy to label every
+    state; with probability ``beta`` the policy's action is executed instead of
+    the expert's (DAgger mixing; ``beta = 0`` is pure teacher forcing).
+    """
+    if mode not in ("sample", "greedy"):
+        raise ValueError(f"policy_agent mode must be 'sample' or 'greedy', got {mode!r}")
+    step = jax.vmap(policy.step, in_axes=(None, 0, 0))
+    init_carry = jax.vmap(policy.initial_carry, in_axes=(None, 0))
+
+    def init(state):
+        pc = init_carry(params, state.obs)
+        ec = (jax.vmap(tasks.expert_init)(state.info["episode"])
+              if expert_preset is not None else None)
+        return pc, ec
+
+    def act(carry, state, key):
+        pc, ec = carry
+        pc, logits, aux = step(params, pc, state.obs)
+        logits = logits.astype(jnp.float32)
+        if mode == "greedy":
+            action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        else:
+            action = jax.random.categorical(key, logits).astype(jnp.int32)
+        label = action
+        if expert_preset is not None:
+            ec, label = _expert_actions(ec, state, expert_preset)
+            key_mix = jax.random.fold_in(key, 1)
+            use_policy = jax.random.uniform(key_mix, label.shape) < beta
+            action = jnp.where(use_policy, action, label)
+        return (pc, ec), Act(action, logits, label, aux)
+
+    return Agent(init, act)
+
+
+def _expert_actions(ec, state, preset: str):
+    ec, action = jax.vmap(tasks.expert_step, in_axes=(0, 0, 0, None))(
+        ec, state.info["pose"], state.info["episode"], preset)
+    return ec, action.astype(jnp.int32)
+
+
+def expert_agent(preset: str) -> Agent:
+    """The route-following expert (privileged pose), as a baseline and BC teacher."""
+    n = actions.num_actions(preset)
+
+    def init(state):
+        return jax.vmap(tasks.expert_init)(state.info["episode"])
+
+    def act(carry, state, key):
+        carry, action = _expert_actions(carry, state, preset)
+        return carry, Act(action, jax.nn.one_hot(action, n) * 10.0, action)
+
+    return Agent(init, act)
+
+
+def scripted_agent(name: str, preset: str) -> Agent:
+    """Baselines: ``random`` (uniform over all actions), ``stop`` (stop at the
+    start) and ``forward`` (always the preset's shortest forward move)."""
+    n = actions.num_actions(preset)
+    if name not in ("random", "stop", "forward"):
+        raise ValueError(f"unknown scripted baseline {name!r}; expected random, stop, forward")
+
+    def act(carry, state, key):
+        b = state.done.shape[0]
+        if name == "random":
+            action = jax.random.randint(key, (b,), 0, n, dtype=jnp.int32)
+        elif name == "stop":
+            action = jnp.zeros((b,), jnp.int32)
+        else:
+            action = jnp.ones((b,), jnp.int32)
+        return carry, Act(action, jnp.zeros((b, n)), action)
+
+    return Agent(lambda state: (), act)

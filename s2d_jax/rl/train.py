@@ -1,0 +1,298 @@
+"""Trainer factory: behaviour cloning and GRPO as single compiled steps.
+
+``make_train(config)`` builds the env, the policy and the frozen image–text
+encoder's hooks, and returns a :class:`Trainer` of pure functions:
+
+* ``bc_step(state, key) -> (state, metrics)``: sample training episodes,
+  roll the expert out, teacher-force the policy, one optimiser update;
+* ``grpo_step(state, key) -> (state, metrics)``: sample G episodes, roll out
+  M trajectories each with π_old (the current parameters), composite rewards,
+  returns and group advantages, then E epochs × minibatches of GRPO updates
+  against the frozen BC reference — one ``jax.jit`` function, compiled once;
+* ``evaluate(params, episodes, key, noise) -> per-episode metrics``: greedy
+  rollouts scored with the benchmark protocol, vmappable over parameter sets,
+  seeds and traced noise levels.
+
+Both steps skip (and count) an update whose loss or gradient is not finite.
+With a ``mesh`` the batch axis of every rollout is sharded over its ``data``
+axis and parameters stay replicated (data parallelism by ``jax.sharding``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from s2d_jax.configs import NoiseParams, TrainConfig
+from s2d_jax.envs import metrics as env_metrics
+from s2d_jax.envs import tasks
+from s2d_jax.envs.nav_env import NavEnv
+from s2d_jax.models.policy import make_policy
+from s2d_jax.rl import bc, clip, grpo, rewards, rollout
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a stage needs to continue: params, optimiser, counters, RNG."""
+
+    params: Any
+    opt_state: Any
+    ref_params: Any  # frozen π_ref (GRPO); None during BC
+    clip_params: Any  # frozen ψ_I, ψ_T of the composite reward (GRPO); None during BC
+    step: jnp.ndarray  # [] int32 updates attempted
+    skipped: jnp.ndarray  # [] int32 updates skipped for non-finite loss/gradient
+    rng: jnp.ndarray  # PRNG key carried across steps (checkpointed)
+
+
+class Trainer(NamedTuple):
+    env: NavEnv
+    policy: Any
+    init_params: Callable
+    bc_init: Callable
+    bc_step: Callable
+    grpo_init: Callable
+    grpo_step: Callable
+    evaluate: Callable
+    evaluate_agent: Callable
+
+
+def make_optimizer(lr: float, total_steps: int, max_grad_norm: float):
+    """Adam with global-norm clipping and a warm-up + cosine schedule."""
+    total = max(int(total_steps), 1)
+    warmup = max(1, min(20, total // 10))
+    schedule = optax.warmup_cosine_decay_schedule(0.0, lr, warmup, max(total, warmup + 1),
+                                                  end_value=0.1 * lr)
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(schedule))
+
+
+def _tree_finite(tree) -> jnp.ndarray:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def guarded_update(optimizer, state: TrainState, loss, grads) -> tuple[TrainState, jnp.ndarray]:
+    """Apply the update only when loss and gradients are finite; count skips."""
+    ok = jnp.isfinite(loss) & _tree_finite(grads)
+    safe_grads = jax.tree.map(lambda g: jnp.where(ok, g, jnp.zeros_like(g)), grads)
+    updates, opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+    state = state.replace(params=keep(params, state.params),
+                          opt_state=keep(opt_state, state.opt_state),
+                          skipped=state.skipped + (~ok).astype(jnp.int32))
+    return state, ok
+
+
+def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
+    """Build the trainer's pure functions for ``config`` (see module docstring)."""
+    env = NavEnv(config.env)
+    env_cfg = config.env
+    policy = make_policy(config.model, env_cfg)
+    horizon = env_cfg.max_steps
+    g_cfg, b_cfg = config.grpo, config.bc
+    bc_horizon = b_cfg.horizon or horizon
+    grpo_horizon = g_cfg.horizon or horizon
+    bc_opt = make_optimizer(b_cfg.lr, b_cfg.steps, 1.0)
+    grpo_opt = make_optimizer(g_cfg.lr, g_cfg.iterations * g_cfg.epochs * g_cfg.minibatches,
+                              g_cfg.max_grad_norm)
+    v_reset = jax.vmap(env.reset)
+
+    def shard(tree):
+        if mesh is None:
+            return tree
+        spec = NamedSharding(mesh, PartitionSpec("data"))
+        return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
+
+    def reset_batch(key, episodes, noise: NoiseParams | None = None):
+        n = episodes.start_pose.shape[0]
+        noise = NoiseParams() if noise is None else noise
+        noise_b = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)),
+                               noise)
+        return shard(v_reset(jax.random.split(key, n), shard(episodes), noise_b))
+
+    def sample_train(key, n):
+        return tasks.sample_split_episodes(key, "train", n, env_cfg)
+
+    # ------------------------------------------------------------------ init
+    def init_params(key):
+        key_ep, key_reset, key_pol = jax.random.split(key, 3)
+        episode = tasks.sample_split_episodes(key_ep, "train", 1, env_cfg)
+        state = reset_batch(key_reset, episode)
+        obs = jax.tree.map(lambda x: x[0], state.obs)
+        return policy.init(key_pol, obs)
+
+    def _new_state(params, optimizer, key, ref_params=None, clip_params=None):
+        return TrainState(params=params, opt_state=optimizer.init(params), ref_params=ref_params,
+                          clip_params=clip_params, step=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32),
+                          rng=key)
+
+    # ------------------------------------------------------------------ BC
+    def bc_init(params, key):
+        return _new_state(jax.tree.map(jnp.copy, params), bc_opt, key)
+
+    def bc_step(state: TrainState, key):
+        key_ep, key_reset, key_roll = jax.random.split(key, 3)
+        episodes = sample_train(key_ep, b_cfg.batch)
+        state0 = reset_batch(key_reset, episodes)
+        if b_cfg.dagger_beta > 0.0:
+            agent = rollout.policy_agent(policy, state.params, "sample",
+                                         expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta)
+        else:
+            agent = rollout.expert_agent(env_cfg.preset)
+        roll = rollout.unroll(env, agent, state0, key_roll, bc_horizon)
+        tr = jax.lax.stop_gradient(roll.transitions)
+        (loss, m), grads = jax.value_and_grad(
+            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, tr.mask), has_aux=True
+        )(state.params)
+        state, ok = guarded_update(bc_opt, state, loss, grads)
+        state = state.replace(step=state.step + 1)
+        m = dict(m, **{"train/grad_norm": optax.global_norm(grads),
+                       "train/skipped": state.skipped.astype(jnp.float32)})
+        return state, m
+
+    # ------------------------------------------------------------------ GRPO
+    def grpo_init(bc_params, clip_params, key):
+        # Fresh buffers: the step donates its state, and callers keep using ``bc_params``.
+        copy = lambda t: jax.tree.map(jnp.copy, t)
+        return _new_state(copy(bc_params), grpo_opt, key, ref_params=copy(bc_params),
+                          clip_params=copy(clip_params))
+
+    def reward_hook(clip_params, txt_emb, rparams):
+        enc = jax.vmap(clip.encode_image, in_axes=(None, 0))
+        step_terms = jax.vmap(rewards.composite_reward,
+                              in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None))
+
+        def hook(rstate, state, act, next_state):
+            emb_next = enc(clip_params, next_state.obs.rgb)
+            t = state.info["step"] + 1  # paper's 1-based step of this action
+            rstate_new, terms = step_terms(
+                rstate, t, act.action == 0, state.info["dist"], next_state.info["dist"],
+                state.info["d_start"], next_state.obs.pose_est[:, :3], emb_next, txt_emb,
+                rparams, config.reward_window)
+            live = state.done < 0.5
+            rstate_new = jax.tree.map(
+                lambda a, b: jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                rstate_new, rstate)
+            return rstate_new, {k: jnp.where(live, v, 0.0) for k, v in terms.items()}
+
+        return hook
+
+    def grpo_rollout(params, clip_params, key, g):
+        key_ep, key_reset, key_roll = jax.random.split(key, 3)
+        m = g_cfg.group_size
+        episodes = rollout.repeat_episodes(sample_train(key_ep, g), m)
+        state0 = reset_batch(key_reset, episodes)
+        txt_emb = jax.vmap(clip.encode_text, in_axes=(None, 0, 0))(
+            clip_params, episodes.tokens, episodes.token_mask)
+        emb0 = jax.vmap(clip.encode_image, in_axes=(None, 0))(clip_params, state0.obs.rgb)
+        rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0))(
+            config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
+        hook = reward_hook(clip_params, txt_emb, config.reward)
+        agent = rollout.policy_agent(policy, params, "sample")
+        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, shard(rstate0))
+
+    def to_groups(x, g):
+        """[T, G·M, ...] -> [G, M, T, ...]."""
+        x = x.reshape((x.shape[0], g, -1) + x.shape[2:])
+        return jnp.moveaxis(x, 0, 2)
+
+    def grpo_step(state: TrainState, key):
+        g, m = g_cfg.episodes_per_iter, g_cfg.group_size
+        key_roll, key_perm = jax.random.split(key)
+        roll = grpo_rollout(state.params, state.clip_params, key_roll, g)
+        tr = jax.lax.stop_gradient(roll.transitions)
+        returns = grpo.discounted_returns(tr.extras["total"], tr.mask, g_cfg.gamma)
+        adv = grpo.group_advantages(returns.reshape(g, m), g_cfg.eps_adv)
+        logp_all = jax.nn.log_softmax(tr.logits, axis=-1)
+        logp_old = jnp.take_along_axis(logp_all, tr.action[..., None], axis=-1)[..., 0]
+        ref_logits = jax.lax.stop_gradient(bc.replay_logits(policy, state.ref_params, tr.obs))
+
+        n_mb = g_cfg.minibatches
+        mb_g = g // n_mb
+
+        def select(x, idx):  # time-major [T, G·M, ...] -> minibatch of groups idx
+            x = x.reshape((x.shape[0], g, m) + x.shape[2:])[:, idx]
+            return x.reshape((x.shape[0], mb_g * m) + x.shape[3:])
+
+        def mb_loss(params, idx):
+            obs = jax.tree.map(lambda x: select(x, idx), tr.obs)
+            logits = bc.replay_logits(policy, params, obs)
+            gm = lambda x: to_groups(select(x, idx), mb_g)
+            return grpo.grpo_loss(to_groups(logits, mb_g), gm(tr.action), gm(logp_old),
+                                  gm(ref_logits), adv[idx], gm(tr.mask), g_cfg.clip_eps,
+                                  g_cfg.beta)
+
+        def update(state, idx):
+            (loss, mets), grads = jax.value_and_grad(mb_loss, has_aux=True)(state.params, idx)
+            state, ok = guarded_update(grpo_opt, state, loss, grads)
+            mets = dict(mets, **{"train/loss": loss, "train/grad_norm": optax.global_norm(grads)})
+            return state.replace(step=state.step + 1), mets
+
+        def epoch(state, key_e):
+            perm = jax.random.permutation(key_e, g).reshape(n_mb, mb_g)
+            return jax.lax.scan(update, state, perm)
+
+        state, mets = jax.lax.scan(epoch, state, jax.random.split(key_perm, g_cfg.epochs))
+        out = jax.tree.map(jnp.mean, mets)
+        live = tr.mask.astype(jnp.float32)
+        for name, v in tr.extras.items():
+            out[f"reward/{name}"] = jnp.mean(jnp.sum(v * live, axis=0))
+        final_dist = roll.final_state.info["dist"]
+        success = roll.final_state.info["stopped"] & (final_dist <= env_cfg.success_radius)
+        out.update({"train/return": jnp.mean(returns), "train/return_std": jnp.std(returns),
+                    "train/sr": 100.0 * jnp.mean(success.astype(jnp.float32)),
+                    "train/episode_len": jnp.mean(live.sum(0)),
+                    "train/adv_abs": jnp.mean(jnp.abs(adv)),
+                    "train/skipped": state.skipped.astype(jnp.float32)})
+        return state, out
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):
+        """Per-episode benchmark metrics ``{name: [B]}`` of ``agent`` on ``episodes``."""
+        key_reset, key_roll = jax.random.split(key)
+        state0 = reset_batch(key_reset, episodes, noise)
+        roll = rollout.unroll(env, agent, state0, key_roll, horizon)
+        path = rollout.positions(roll)
+        per = jax.vmap(lambda p, n, gl, r, rl: env_metrics.episode_metrics(
+            p, n, gl, r, rl, protocol=env_cfg.protocol))(
+            path, roll.num_steps, episodes.goal, episodes.reference, episodes.reference_len)
+        per = dict(per, steps=roll.num_steps.astype(jnp.float32),
+                   collisions=roll.final_state.info["collisions"].astype(jnp.float32))
+        return per
+
+    def evaluate(params, episodes, key, noise: NoiseParams | None = None):
+        """Greedy S2D policy; vmap over ``params``, ``key`` or ``noise`` for sweeps."""
+        return evaluate_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
+                              noise)
+
+    if g_cfg.episodes_per_iter % g_cfg.minibatches:
+        raise ValueError(f"grpo.episodes_per_iter={g_cfg.episodes_per_iter} must be divisible "
+                         f"by grpo.minibatches={g_cfg.minibatches}")
+    return Trainer(env=env, policy=policy, init_params=jax.jit(init_params), bc_init=bc_init,
+                   bc_step=jax.jit(bc_step, donate_argnums=0), grpo_init=grpo_init,
+                   grpo_step=jax.jit(grpo_step, donate_argnums=0),
+                   evaluate=jax.jit(evaluate), evaluate_agent=evaluate_agent)
+
+
+def summarize(per_episode: dict) -> dict:
+    """Aggregate per-episode metrics (host side): SR/OSR/SPL/nDTW in %, NE in m."""
+    import numpy as np
+
+    out = {}
+    for k, v in per_episode.items():
+        v = np.asarray(v, dtype=np.float64)
+        if k == "success":
+            out["sr"] = 100.0 * v.mean()
+        elif k == "oracle_success":
+            out["osr"] = 100.0 * v.mean()
+        elif k in ("spl", "ndtw", "sdtw"):
+            out[k] = 100.0 * v.mean()
+        else:
+            out[k] = float(v.mean())
+    out["episodes"] = int(np.asarray(next(iter(per_episode.values()))).shape[0])
+    return {k: (round(float(v), 3) if k != "episodes" else v) for k, v in out.items()}
