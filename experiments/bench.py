@@ -1,0 +1,255 @@
+"""Throughput benchmark (DESIGN.md §8).
+
+    python -m experiments.bench --json FILE [--batch B] [--image 64] [--objects 64]
+        [--only render,env,mjx,policy,rollout,grpo,unfused] [--devices N]
+
+Measures on whatever backend JAX runs (compilation excluded, each figure the
+best of ``--repeats`` timed runs after a warm-up):
+
+* ``render_frames_per_s``       ray-cast RGB-D + instance frames
+* ``env_steps_per_s``           kinematic env steps (rendering, detector, grounding included)
+* ``env_steps_per_s_mjx``       MJX quadrotor env steps
+* ``policy_steps_per_s``        S2D policy steps (vmapped ``step``)
+* ``rollout_agent_steps_per_s`` policy + env steps inside one ``lax.scan`` rollout
+* ``grpo_agent_steps_per_s``    the fused GRPO iteration (rollout and update), agent steps/s
+* ``unfused_agent_steps_per_s`` the same work as a Python loop of per-step jitted calls
+
+Absolute numbers mean something only on a GPU; on CPU quote ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s2d_jax.configs import CameraConfig, ModelConfig, SceneConfig, preset
+from s2d_jax.envs import actions, camera, scene, tasks
+from s2d_jax.envs.nav_env import NavEnv
+
+ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
+
+
+def _time(fn, *args, repeats: int = 3) -> float:
+    """Best wall time of ``fn(*args)`` (after one warm-up call), seconds."""
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _config(args):
+    cfg = preset(args.preset)
+    env = dataclasses.replace(
+        cfg.env, camera=CameraConfig(width=args.image, height=args.image),
+        scene=dataclasses.replace(cfg.env.scene, num_objects=args.objects))
+    model = dataclasses.replace(cfg.model, history=args.history, d_h=args.d_h)
+    return dataclasses.replace(cfg, env=env, model=model)
+
+
+def _batch_states(env: NavEnv, b: int, key):
+    episodes = tasks.sample_split_episodes(key, "train", b, env.config)
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(key, b), episodes)
+
+
+def bench_render(cfg, b, steps, repeats):
+    sc_cfg: SceneConfig = cfg.env.scene
+    cam = cfg.env.camera
+    keys = jax.random.split(jax.random.PRNGKey(0), b)
+    scenes = jax.jit(jax.vmap(lambda k: scene.generate_scene(k, sc_cfg)))(keys)
+    poses = jax.vmap(lambda k: jnp.concatenate([
+        jax.random.uniform(k, (2,), maxval=sc_cfg.grid * sc_cfg.pitch),
+        jnp.array([15.0]), jax.random.uniform(k, (1,), maxval=6.28)]))(keys)
+
+    @jax.jit
+    def run(scenes, poses):
+        def body(acc, i):
+            rgb, depth, _ = jax.vmap(lambda s, p, k: camera.render(s, p, cam, k, 0.0))(
+                scenes, poses + i * 0.1, keys)
+            return acc + depth.mean() + rgb.mean(), None
+        return jax.lax.scan(body, 0.0, jnp.arange(steps, dtype=jnp.float32))[0]
+
+    return b * steps / _time(run, scenes, poses, repeats=repeats)
+
+
+def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
+    env = NavEnv(dataclasses.replace(cfg.env, dynamics=dynamics, max_steps=10**6))
+    state = _batch_states(env, b, jax.random.PRNGKey(1))
+    n = actions.num_actions(cfg.env.preset)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            a = jax.random.randint(k, (b,), 1, n)
+            return jax.vmap(env.step)(s, a), None
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[0].info["pose"]
+
+    return b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
+
+
+def bench_policy(cfg, b, steps, repeats):
+    from s2d_jax.models.policy import make_policy
+
+    env = NavEnv(cfg.env)
+    state = _batch_states(env, b, jax.random.PRNGKey(3))
+    policy = make_policy(cfg.model, cfg.env)
+    params = policy.init(jax.random.PRNGKey(4), jax.tree.map(lambda x: x[0], state.obs))
+    carry = jax.jit(jax.vmap(policy.initial_carry, in_axes=(None, 0)))(params, state.obs)
+    step = jax.vmap(policy.step, in_axes=(None, 0, 0))
+
+    @jax.jit
+    def run(params, carry, obs):
+        def body(c, i):
+            o = obs.replace(pose_est=obs.pose_est + i, step=obs.step + i.astype(jnp.int32))
+            c, logits, _ = step(params, c, o)
+            return c, logits.sum()
+        return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.float32))[1]
+
+    return b * steps / _time(run, params, carry, state.obs, repeats=repeats)
+
+
+def bench_training(cfg, which, repeats):
+    """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s."""
+    from s2d_jax.rl import bc, clip, rollout
+    from s2d_jax.rl.train import make_train
+
+    trainer = make_train(cfg)
+    g, m, t = cfg.grpo.episodes_per_iter, cfg.grpo.group_size, cfg.env.max_steps
+    key = jax.random.PRNGKey(5)
+    params = trainer.init_params(key)
+    clip_params = clip.init_clip(key, cfg.env, cfg.clip)
+    out = {}
+    agent_steps = g * m * t
+    if "rollout" in which:
+        episodes = rollout.repeat_episodes(
+            tasks.sample_split_episodes(key, "train", g, cfg.env), m)
+
+        @jax.jit
+        def fused_rollout(params, key):
+            state0 = jax.vmap(trainer.env.reset)(jax.random.split(key, g * m), episodes)
+            agent = rollout.policy_agent(trainer.policy, params, "sample")
+            return rollout.unroll(trainer.env, agent, state0, key, t).transitions.action
+        out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
+                                                               repeats=repeats)
+    if "grpo" in which or "unfused" in which:
+        state = trainer.grpo_init(params, clip_params, key)
+        step = trainer.grpo_step
+        jax.block_until_ready(step(jax.tree.map(jnp.copy, state), key))
+        best = float("inf")
+        for i in range(repeats):
+            s = jax.tree.map(jnp.copy, state)
+            t0 = time.perf_counter()
+            jax.block_until_ready(step(s, jax.random.fold_in(key, i)))
+            best = min(best, time.perf_counter() - t0)
+        out["grpo_agent_steps_per_s"] = agent_steps / best
+        out["grpo_iteration_s"] = best
+    if "unfused" in which:
+        out["unfused_agent_steps_per_s"] = agent_steps / _unfused(trainer, cfg, params, key,
+                                                                  bc, rollout)
+    return out
+
+
+def _unfused(trainer, cfg, params, key, bc, rollout):
+    """A PyTorch-style loop: one jitted call per env step and per policy step, then the update."""
+    g, m, t = cfg.grpo.episodes_per_iter, cfg.grpo.group_size, cfg.env.max_steps
+    env, policy = trainer.env, trainer.policy
+    episodes = rollout.repeat_episodes(tasks.sample_split_episodes(key, "train", g, cfg.env), m)
+    reset = jax.jit(jax.vmap(env.reset))
+    env_step = jax.jit(jax.vmap(env.step))
+    init = jax.jit(jax.vmap(policy.initial_carry, in_axes=(None, 0)))
+    pol_step = jax.jit(jax.vmap(policy.step, in_axes=(None, 0, 0)))
+    sample = jax.jit(lambda k, lg: jax.random.categorical(k, lg))
+
+    def loss(p, obs, acts):
+        lg = bc.replay_logits(policy, p, obs)
+        return -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(lg), acts[..., None], -1))
+    grad = jax.jit(jax.grad(loss))
+
+    def one_iteration():
+        state = reset(jax.random.split(key, g * m), episodes)
+        carry = init(params, state.obs)
+        obs_seq, act_seq = [], []
+        for i in range(t):
+            carry, logits, _ = pol_step(params, carry, state.obs)
+            a = sample(jax.random.fold_in(key, i), logits)
+            obs_seq.append(state.obs)
+            act_seq.append(a)
+            state = env_step(state, a)
+        obs = jax.tree.map(lambda *x: jnp.stack(x), *obs_seq)
+        return grad(params, obs, jnp.stack(act_seq))
+
+    jax.block_until_ready(one_iteration())
+    t0 = time.perf_counter()
+    jax.block_until_ready(one_iteration())
+    return time.perf_counter() - t0
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--preset", default="quick")
+    p.add_argument("--batch", type=int, default=1024, help="envs for render/env/policy")
+    p.add_argument("--mjx-batch", type=int, default=None)
+    p.add_argument("--steps", type=int, default=10, help="scan length of the timed loops")
+    p.add_argument("--image", type=int, default=32)
+    p.add_argument("--objects", type=int, default=64)
+    p.add_argument("--history", type=int, default=8)
+    p.add_argument("--d-h", type=int, default=64)
+    p.add_argument("--groups", type=int, default=None, help="GRPO episodes per iteration G")
+    p.add_argument("--group-size", type=int, default=None, help="GRPO trajectories per group M")
+    p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--only", default=",".join(ALL))
+    args = p.parse_args(argv)
+    which = tuple(w for w in args.only.split(",") if w)
+    bad = [w for w in which if w not in ALL]
+    if bad:
+        p.error(f"--only: unknown benchmark(s) {bad}; expected some of {ALL}")
+    cfg = _config(args)
+    if args.groups or args.group_size or args.horizon:
+        grpo = dataclasses.replace(cfg.grpo, episodes_per_iter=args.groups or
+                                   cfg.grpo.episodes_per_iter,
+                                   group_size=args.group_size or cfg.grpo.group_size)
+        env = dataclasses.replace(cfg.env, max_steps=args.horizon or cfg.env.max_steps)
+        cfg = dataclasses.replace(cfg, grpo=grpo, env=env)
+    res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+           "batch": args.batch, "image": args.image, "objects": args.objects,
+           "history": args.history, "d_h": args.d_h,
+           "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
+           "horizon": cfg.env.max_steps}
+    b, s, r = args.batch, args.steps, args.repeats
+    runners = {
+        "render": lambda: {"render_frames_per_s": bench_render(cfg, b, s, r)},
+        "env": lambda: {"env_steps_per_s": bench_env(cfg, b, s, r)},
+        "mjx": lambda: {"env_steps_per_s_mjx": bench_env(cfg, args.mjx_batch or b, s, r,
+                                                         "mjx")},
+        "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r)},
+    }
+    for name in which:
+        if name in runners:
+            t0 = time.perf_counter()
+            res.update(runners[name]())
+            print(f"[{name}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+    train_which = [w for w in which if w in ("rollout", "grpo", "unfused")]
+    if train_which:
+        res.update(bench_training(cfg, train_which, r))
+    if "grpo_agent_steps_per_s" in res and "unfused_agent_steps_per_s" in res:
+        res["fused_over_unfused"] = res["grpo_agent_steps_per_s"] / res["unfused_agent_steps_per_s"]
+    res = {k: (float(np.round(v, 3)) if isinstance(v, float) else v) for k, v in res.items()}
+    print(json.dumps(res, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""Main job: image–text encoder → behaviour cloning → GRPO → evaluation (OpenFly protocol).
+
+    python -m experiments.grpo_openfly [--preset quick|full] [--run-dir DIR] [--seed N]
+        [--set key=value ...] [--resume] [--stages clip,bc,grpo,eval]
+
+With no options it runs the ``quick`` preset (about 10 minutes on a 2-core CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+PRESET_HELP = """presets:
+  quick  32x32 RGB-D, d_h=64, H=8; CLIP 300 steps, BC 300 steps (batch 32),
+         GRPO 20 iterations of 8 episodes x 8 trajectories; 64 eval episodes a split.
+         Sized for a 2-core CPU (about 10 minutes).
+  full   64x64 RGB-D, d_h=128, H=16; CLIP 1500, BC 3000 (batch 256), GRPO 100 x (64 x 8);
+         512 eval episodes a split. Sized for one H100 (about 8 minutes).
+  smoke  tiny shapes for tests (seconds).
+
+--set takes dotted keys of the typed config, e.g.
+  --set bc.steps=50 --set model.d_h=32 --set env.camera.width=64 --set grpo.beta=0.05
+  --set reward.lam_s=0.1 --set env.dynamics=mjx --set eval.splits=val_unseen,test
+"""
+
+
+def parse_args(argv=None):
+    from s2d_jax.configs import PRESET_NAMES
+
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.grpo_openfly", description=__doc__.splitlines()[0],
+        epilog=PRESET_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="quick", choices=PRESET_NAMES,
+                   help="named configuration (default: quick)")
+    p.add_argument("--run-dir", default=None,
+                   help="output directory (default: runs/<preset>-seed<N>)")
+    p.add_argument("--seed", type=int, default=0, help="root PRNG seed (default: 0)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config field (repeatable)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --run-dir from its last checkpoints")
+    p.add_argument("--stages", default="clip,bc,grpo,eval",
+                   help="comma-separated subset of clip,bc,grpo,eval (default: all)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    return p.parse_args(argv)
+
+
+def build_config(args):
+    import dataclasses
+
+    from s2d_jax.configs import apply_overrides, preset
+
+    overrides = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        overrides[key.strip()] = value.strip()
+    cfg = apply_overrides(preset(args.preset), overrides)
+    return dataclasses.replace(cfg, seed=args.seed)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        config = build_config(args)
+        stages = tuple(s for s in args.stages.split(",") if s)
+        from s2d_jax.experiment import STAGES
+
+        bad = [s for s in stages if s not in STAGES]
+        if bad:
+            raise ValueError(f"--stages: unknown stage(s) {bad}; expected some of {STAGES}")
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run_dir = args.run_dir or os.path.join("runs", f"{args.preset}-seed{args.seed}")
+    from s2d_jax.experiment import run
+
+    t0 = time.time()
+    try:
+        results = run(config, run_dir, stages, resume=args.resume,
+                      progress=not args.no_progress)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"finished in {time.time() - t0:.0f} s; outputs in {run_dir}")
+    for split in config.eval.splits:
+        if split in results:
+            r = results[split]
+            print(f"  {split:>10}: SR {r['sr']:.1f}%  OSR {r['osr']:.1f}%  NE {r['ne']:.1f} m  "
+                  f"SPL {r['spl']:.1f}%")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

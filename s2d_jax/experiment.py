@@ -1,0 +1,312 @@
+"""The main job's stages: image–text encoder, behaviour cloning, GRPO, evaluation.
+
+``run(config, run_dir, stages, resume)`` is what ``python -m
+experiments.grpo_openfly`` calls. Every stage derives its per-step keys as
+``fold_in(stage_key, step)``, so a run resumed from a checkpoint replays
+exactly the steps an uninterrupted run would have taken and ends with the
+same ``results.json`` (same seed, same machine).
+
+Run-directory layout: ``config.json``, ``metrics.jsonl``, ``tb/`` (TensorBoard
+events), ``ckpt/<stage>/`` (orbax), ``results.json``, ``results.md``,
+``plots/*.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from s2d_jax import viz
+from s2d_jax.configs import TrainConfig, to_dict
+from s2d_jax.envs import language, tasks
+from s2d_jax.models.dta import prompt_to_text
+from s2d_jax.rl import clip, rollout
+from s2d_jax.rl.checkpoint import Checkpointer
+from s2d_jax.rl.train import make_train, summarize
+
+STAGES = ("clip", "bc", "grpo", "eval")
+BASELINES = ("random", "stop", "forward", "expert", "bc")
+
+
+class RunLogger:
+    """metrics.jsonl + TensorBoard + in-memory history for the plots."""
+
+    def __init__(self, run_dir: str, resume: bool):
+        from tensorboardX import SummaryWriter
+
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        self.history: dict[str, dict[str, list]] = {}
+        if resume and os.path.exists(self.path):
+            with open(self.path) as f:
+                for line in f:
+                    rec = json.loads(line)
+                    self._remember(rec)
+        elif os.path.exists(self.path):
+            os.remove(self.path)
+        self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
+
+    def _remember(self, rec):
+        hist = self.history.setdefault(rec["stage"], {})
+        for k, v in rec.items():
+            if k not in ("stage", "step", "time"):
+                hist.setdefault(k, []).append((rec["step"], v))
+
+    def truncate(self, stage: str, step: int) -> None:
+        """Forget records of ``stage`` past ``step`` (they will be replayed after resume)."""
+        if not os.path.exists(self.path):
+            return
+        with open(self.path) as f:
+            recs = [json.loads(line) for line in f]
+        keep = [r for r in recs if not (r["stage"] == stage and r["step"] > step)]
+        with open(self.path, "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in keep)
+        self.history = {}
+        for r in keep:
+            self._remember(r)
+
+    def log(self, stage: str, step: int, metrics: dict) -> dict:
+        rec = {"stage": stage, "step": int(step), "time": time.time()}
+        rec.update({k: float(v) for k, v in metrics.items()})
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        for k, v in metrics.items():
+            self.tb.add_scalar(f"{stage}/{k}", float(v), int(step))
+        self._remember(rec)
+        return rec
+
+    def close(self):
+        self.tb.close()
+
+
+def _postfix(m: dict, keys: tuple[str, ...]) -> dict:
+    return {k.split("/")[-1]: f"{float(m[k]):.3g}" for k in keys if k in m}
+
+
+def _loop(stage, step_fn, state, stage_key, total, ckpt: Checkpointer, logger: RunLogger,
+          config: TrainConfig, show: tuple[str, ...], eval_fn=None, progress=True):
+    """Thin Python loop: jitted steps, logs, periodic evaluation and checkpoints."""
+    start = int(state.step) if ckpt.latest_step() is not None else 0
+    bar = tqdm(total=total, initial=start, desc=stage, disable=not progress, dynamic_ncols=True)
+    for i in range(start, total):
+        state, m = step_fn(state, jax.random.fold_in(stage_key, i))
+        done = i + 1
+        if done % config.log_every == 0 or done == total:
+            m = jax.device_get(m)
+            if eval_fn is not None:
+                m.update(eval_fn(state))
+            logger.log(stage, done, m)
+            bar.set_postfix(_postfix(m, show))
+        if done % config.checkpoint_every == 0 or done == total:
+            ckpt.save(done, state)
+        bar.update(1)
+    bar.close()
+    return state
+
+
+def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
+        progress: bool = True) -> dict:
+    """Run the requested stages in ``run_dir``; returns the results dict."""
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown:
+        raise ValueError(f"unknown stage(s) {unknown}; expected a subset of {STAGES}")
+    os.makedirs(run_dir, exist_ok=True)
+    ckpt_root = os.path.join(run_dir, "ckpt")
+    if not resume and os.path.isdir(ckpt_root) and os.listdir(ckpt_root):
+        raise ValueError(f"run directory {run_dir} already holds checkpoints; pass --resume to "
+                         "continue it or choose another --run-dir")
+    cfg_json = to_dict(config)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(cfg_json, f, indent=2, default=float)
+    cfg_json = json.loads(json.dumps(cfg_json, default=float))
+    logger = RunLogger(run_dir, resume)
+    root = jax.random.PRNGKey(config.seed)
+    k_clip, k_init, k_bc, k_grpo, k_eval = (jax.random.fold_in(root, i) for i in range(5))
+    trainer = make_train(config)
+    env_cfg = config.env
+    ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
+    val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
+    quick_eval = lambda params: summarize(jax.device_get(
+        trainer.evaluate(params, val_small, k_eval)))
+
+    # ---- stage: frozen image–text encoder ψ_I, ψ_T
+    clip_like = clip.init_clip(jax.random.PRNGKey(0), env_cfg, config.clip)
+    if ckpts["clip"].latest_step() is not None:
+        clip_params, _ = ckpts["clip"].restore(clip_like)
+    elif "clip" in stages or "grpo" in stages:
+        clip_params, cm = clip.train_clip(k_clip, env_cfg, config.clip, progress=progress)
+        cm = dict(cm, **{"clip/retrieval_top1": clip.retrieval_accuracy(
+            clip_params, k_clip, env_cfg, 32, "test")})
+        logger.log("clip", config.clip.steps, cm)
+        ckpts["clip"].save(config.clip.steps, clip_params)
+    else:
+        clip_params = clip_like
+
+    # ---- stage 1: behaviour cloning
+    params0 = trainer.init_params(k_init)
+    bc_state = trainer.bc_init(params0, k_bc)
+    if ckpts["bc"].latest_step() is not None:
+        bc_state, _ = ckpts["bc"].restore(bc_state)
+        logger.truncate("bc", int(bc_state.step))
+    if "bc" in stages:
+        bc_state = _loop("bc", trainer.bc_step, bc_state, k_bc, config.bc.steps, ckpts["bc"],
+                         logger, config, ("bc/loss", "bc/accuracy", "eval/sr"),
+                         eval_fn=lambda s: {"eval/sr": quick_eval(s.params)["sr"]},
+                         progress=progress)
+    bc_params = bc_state.params
+
+    # ---- stage 2: GRPO
+    grpo_state = trainer.grpo_init(bc_params, clip_params, k_grpo)
+    if ckpts["grpo"].latest_step() is not None:
+        grpo_state, _ = ckpts["grpo"].restore(grpo_state)
+        logger.truncate("grpo", int(grpo_state.step) // _updates_per_iter(config))
+    if "grpo" in stages:
+        grpo_state = _grpo_loop(trainer, grpo_state, k_grpo, ckpts["grpo"], logger, config,
+                                quick_eval, progress)
+    params = grpo_state.params
+
+    results = {}
+    if "eval" in stages:
+        results = evaluate_all(trainer, config, params, bc_params, k_eval, progress)
+        with open(os.path.join(run_dir, "results.json"), "w") as f:
+            json.dump(results, f, indent=2)
+        with open(os.path.join(run_dir, "results.md"), "w") as f:
+            f.write(results_markdown(results, config))
+        make_plots(trainer, config, params, logger, run_dir, k_eval)
+    logger.close()
+    for c in ckpts.values():
+        c.close()
+    return results
+
+
+def _updates_per_iter(config: TrainConfig) -> int:
+    return config.grpo.epochs * config.grpo.minibatches
+
+
+def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
+    """GRPO iterations; ``state.step`` counts optimiser updates, iterations = step / (E·mb)."""
+    per = _updates_per_iter(config)
+    total = config.grpo.iterations
+    start = int(state.step) // per if ckpt.latest_step() is not None else 0
+    bar = tqdm(total=total, initial=start, desc="grpo", disable=not progress,
+               dynamic_ncols=True)
+    for i in range(start, total):
+        state, m = trainer.grpo_step(state, jax.random.fold_in(key, i))
+        done = i + 1
+        if done % max(1, config.log_every // 5) == 0 or done == total:
+            m = jax.device_get(m)
+            m["eval/sr"] = quick_eval(state.params)["sr"]
+            logger.log("grpo", done, m)
+            bar.set_postfix(_postfix(m, ("train/return", "grpo/kl", "eval/sr")))
+        if done % max(1, config.checkpoint_every // 5) == 0 or done == total:
+            ckpt.save(done, state)
+        bar.update(1)
+    bar.close()
+    return state
+
+
+def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True) -> dict:
+    """Policy rows per split plus baseline rows, as DESIGN.md §7 lays out."""
+    env_cfg = config.env
+    preset = env_cfg.preset
+    results: dict = {"baselines": {b: {} for b in BASELINES}}
+    agents = {
+        "random": rollout.scripted_agent("random", preset),
+        "stop": rollout.scripted_agent("stop", preset),
+        "forward": rollout.scripted_agent("forward", preset),
+        "expert": rollout.expert_agent(preset),
+    }
+    run_agent = {name: jax.jit(lambda eps, k, a=a: trainer.evaluate_agent(a, eps, k))
+                 for name, a in agents.items()}
+    splits = list(config.eval.splits)
+    for split in tqdm(splits, desc="eval", disable=not progress):
+        episodes = tasks.make_split(split, config.eval.episodes, env_cfg)
+        k = jax.random.fold_in(key, hash(split) % 1000)
+        results[split] = summarize(jax.device_get(trainer.evaluate(params, episodes, k)))
+        results["baselines"]["bc"][split] = summarize(
+            jax.device_get(trainer.evaluate(bc_params, episodes, k)))
+        for name, fn in run_agent.items():
+            results["baselines"][name][split] = summarize(jax.device_get(fn(episodes, k)))
+    return results
+
+
+def results_markdown(results: dict, config: TrainConfig) -> str:
+    cols = ("ne", "sr", "osr", "spl")
+    lines = [f"# Results ({config.env.protocol} protocol)", "",
+             "NE in metres; SR, OSR, SPL in percent.", "",
+             "| split | method | " + " | ".join(c.upper() for c in cols) + " | episodes |",
+             "|---|---|" + "---|" * (len(cols) + 1)]
+    for split in config.eval.splits:
+        if split not in results:
+            continue
+        rows = [("S2D (BC+GRPO)", results[split])]
+        rows += [(b, results["baselines"][b].get(split, {})) for b in BASELINES]
+        for name, r in rows:
+            vals = " | ".join(f"{r.get(c, float('nan')):.1f}" for c in cols)
+            lines.append(f"| {split} | {name} | {vals} | {r.get('episodes', 0)} |")
+    return "\n".join(lines) + "\n"
+
+
+def make_plots(trainer, config: TrainConfig, params, logger: RunLogger, run_dir: str, key):
+    """Learning curves, bird's-eye views of val_unseen episodes, a DTA frame strip."""
+    out = os.path.join(run_dir, "plots")
+    os.makedirs(out, exist_ok=True)
+    for stage in ("bc", "grpo"):
+        hist = logger.history.get(stage, {})
+        viz.plot_curves(hist, os.path.join(out, f"curves_{stage}.png"), f"{stage} learning curves")
+    env_cfg = config.env
+    vocab = language.default_vocabulary()
+    episodes = tasks.make_split("val_unseen", 6, env_cfg)
+    agent = rollout.policy_agent(trainer.policy, params, "greedy")
+    roll = jax.jit(lambda eps, k: _greedy_rollout(trainer, agent, eps, k))(episodes, key)
+    roll = jax.device_get(roll)
+    per = jax.device_get(trainer.evaluate(params, episodes, key))
+    paths = np.asarray(rollout.positions(roll))
+    eps = jax.device_get(episodes)
+    panels = []
+    for b in range(paths.shape[0]):
+        n = int(roll.num_steps[b])
+        sc = jax.tree.map(lambda x: np.asarray(x[b]), eps.scene)
+        panels.append({
+            "scene": {"center": sc.center, "half": sc.half, "category": sc.category,
+                      "color": sc.color, "valid": sc.valid},
+            "mention": np.asarray(eps.mention_mask[b]),
+            "reference": np.asarray(eps.reference[b][: int(eps.reference_len[b])]),
+            "path": paths[b, : n + 1], "goal": np.asarray(eps.goal[b]),
+            "instruction": vocab.decode(np.asarray(eps.tokens[b]), np.asarray(eps.token_mask[b])),
+            "success": bool(per["success"][b]), "ne": float(per["ne"][b]),
+        })
+    viz.plot_birdseye(panels, os.path.join(out, "birdseye_val_unseen.png"),
+                      env_cfg.success_radius)
+    # Egocentric strip of episode 0 with the key frames chosen at its last live step.
+    n0 = max(1, min(int(roll.num_steps[0]), 16))
+    tr = roll.transitions
+    frames = np.asarray(tr.obs.rgb[:n0, 0])
+    step = n0 - 1
+    aux = {k: np.asarray(v[step, 0]) for k, v in tr.aux.items()}
+    key_frames = _key_frame_steps(aux)
+    viz.plot_frame_strip(frames, key_frames, prompt_to_text(aux["prompt"]),
+                         panels[0]["instruction"], os.path.join(out, "frames_dta.png"), step)
+
+
+def _key_frame_steps(aux: dict) -> list[int]:
+    """Absolute time indices of the key frames the policy selected at ``step``."""
+    idx, valid = aux["key_idx"], aux["key_valid"]
+    steps = aux.get("key_steps")
+    if steps is not None:
+        return [int(s) for s, v in zip(steps, valid) if v]
+    return [int(i) for i, v in zip(idx, valid) if v]
+
+
+def _greedy_rollout(trainer, agent, episodes, key):
+    key_reset, key_roll = jax.random.split(key)
+    n = episodes.start_pose.shape[0]
+    state0 = jax.vmap(trainer.env.reset)(jax.random.split(key_reset, n), episodes)
+    return rollout.unroll(trainer.env, agent, state0, key_roll, trainer.env.config.max_steps)
+
+
+__all__ = ["run", "evaluate_all", "results_markdown", "make_plots", "STAGES", "BASELINES"]
