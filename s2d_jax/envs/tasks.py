@@ -1,0 +1,554 @@
+"""Routes, goals, instructions, splits and the route-following expert (DESIGN.md §3).
+
+Routes live on the street graph: intersections (i·pitch, j·pitch) are nodes,
+street segments edges; streets are free at every altitude, so a route that
+moves along street centre lines (vertical legs at intersections) never enters
+a box. An episode:
+
+* starts on a street (or at an intersection) behind the first sub-goal's
+  intersection, at altitude z₀, yaw a multiple of the preset's turn increment;
+* climbs/descends to a cruise altitude z_c, then visits 1..G sub-goal
+  intersections, each beside a landmark, by straight hops of whole blocks;
+* ends at a landmark beside the last intersection reached: either above it
+  (goal_height_above over its top, approached along the street to the
+  landmark's axis, then a vertical leg, then straight over it) or beside it in
+  the street at z_c.
+
+Landmarks are referenced by colour + category, and only landmarks whose pair is
+unique in the scene are used, so colour or category alone never suffices when a
+distractor exists. Relations (turn direction, side of a passed landmark) come
+from the route geometry. Under jit, C candidate routes are drawn and the first
+valid one (found, fits R reference rows and N tokens, start farther than
+min_start_goal from the goal, expert cost within the step limit) is kept.
+
+Splits: 'train' and 'val_seen' share the training scenes (different episode
+streams); 'val_unseen' and 'test' use disjoint scene-seed ranges never used in
+training.
+
+The expert follows the reference polyline leg by leg with the preset's
+actions (pure JAX, vmappable, for behaviour cloning); baselines and a kinematic
+simulator (:func:`simulate`, :func:`report`) serve tests and reports.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s2d_jax.configs import EnvConfig, TaskConfig, validate_env_config
+from s2d_jax.envs import actions, language, metrics
+from s2d_jax.envs import scene as scene_lib
+from s2d_jax.envs.types import Episode, Scene
+
+NUM_CANDIDATES = 8
+SPLITS = ("train", "val_seen", "val_unseen", "test")
+_SCENE_BASE = {"train": 0, "val_seen": 0, "val_unseen": 1_000_000, "test": 2_000_000}
+_STREAM = {"train": 0, "val_seen": 1, "val_unseen": 2, "test": 3}
+_SCENE_ROOT, _EPISODE_ROOT = 7_001, 7_002
+# Per preset: blocks per hop between sub-goals, blocks of the final hop (0 = the goal
+# landmark sits at the last sub-goal's intersection, weighted w_stay against moving on),
+# decay of P(#sub-goals), start offset behind the first sub-goal (fractions of a block;
+# with probability p_node a whole block, i.e. an intersection) and reference row spacing
+# (m). openfly gives ~120 m routes (60 m blocks bound them from below), aerialvln ~450 m.
+ROUTE_SHAPE = {
+    "openfly": dict(hop=(1, 1), final=(0, 1), w_stay=6.0, decay=0.25, start=(0.2, 0.6),
+                    p_node=0.1, spacing=6.0),
+    "aerialvln": dict(hop=(1, 3), final=(1, 2), w_stay=1.0, decay=1.0, start=(0.3, 1.0),
+                      p_node=0.25, spacing=5.0),
+}
+_DIRS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], np.int32)
+TURN, PASS, ARRIVE = 0, 1, 2  # language.MOVE_KINDS
+G_ABOVE, G_CLIMB, G_LOWER, G_BESIDE = 0, 1, 2, 3  # language.GOAL_KINDS
+
+
+def motion(preset: str) -> dict:
+    """Static motion constants of a preset: turn increment, vertical step, forward steps."""
+    tab = actions.action_table(preset)
+    fwd = [(float(tab[a, 0]), a) for a in range(len(tab)) if tab[a, 0] > 0 and tab[a, 1] == 0]
+    return dict(turn=float(abs(tab[2, 3])), vstep=float(tab[4, 2]), side=float(tab[6, 1]),
+                fwd=tuple(sorted(fwd, reverse=True)))
+
+
+def validate_task_config(env_cfg: EnvConfig) -> EnvConfig:
+    """One clear ``ValueError`` naming the bad ``TaskConfig`` field."""
+    validate_env_config(env_cfg)
+    t: TaskConfig = env_cfg.task
+    if not 1 <= t.min_subgoals <= t.max_subgoals:
+        raise ValueError(f"TaskConfig.min_subgoals/max_subgoals: need 1 <= {t.min_subgoals} "
+                         f"<= {t.max_subgoals}")
+    if not 0.0 < t.altitude_min <= t.altitude_max:
+        raise ValueError(f"TaskConfig.altitude_min/altitude_max: need 0 < {t.altitude_min} "
+                         f"<= {t.altitude_max}")
+    if t.goal_height_above <= env_cfg.collision_margin + 2.0:
+        raise ValueError(f"TaskConfig.goal_height_above={t.goal_height_above} must exceed "
+                         f"collision_margin + 2 m")
+    if t.min_start_goal < env_cfg.success_radius:
+        raise ValueError(f"TaskConfig.min_start_goal={t.min_start_goal} must be >= "
+                         f"success_radius={env_cfg.success_radius}")
+    if t.max_tokens < 16 or t.max_ref_len < 8:
+        raise ValueError(f"TaskConfig.max_tokens={t.max_tokens} (>= 16) / max_ref_len="
+                         f"{t.max_ref_len} (>= 8) too small")
+    if t.num_train_scenes < 1 or t.num_eval_scenes < 1:
+        raise ValueError("TaskConfig.num_train_scenes/num_eval_scenes must be >= 1")
+    return env_cfg
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _gumbel_pick(u, mask, log_w=0.0):
+    """Random index among ``mask`` [S] with weights exp(log_w), from uniforms ``u`` [S]
+    (Gumbel-max), and whether any exists."""
+    score = jnp.where(mask, -jnp.log(-jnp.log(u)) + log_w, -jnp.inf)
+    return jnp.argmax(score), jnp.any(mask)
+
+
+def _hops(u_pick, scene, cfg: EnvConfig, n_sub):
+    """First sub-goal landmark and G straight hops; index m = 0..G of the m-th route landmark
+    (0..n_sub−1 sub-goals, n_sub the goal). Returns lms, nodes, incoming dirs [G+1],
+    hop dirs, hop lengths (blocks) [G] and whether every needed hop was found.
+    u_pick [G+2, S] uniforms drive the random choices."""
+    sc, shape, g_max = cfg.scene, ROUTE_SHAPE[cfg.preset], cfg.task.max_subgoals
+    corner = scene_lib.landmark_corner(scene, sc)  # [S, 2]
+    ok = scene_lib.unique_landmark_mask(scene)
+    lm0, found = _gumbel_pick(u_pick[0], ok)
+    node = corner[lm0]
+    back = node[None, :] - _DIRS  # the start street must exist: node − u₀ on the grid
+    d_ok = jnp.all((back >= 0) & (back <= sc.grid), -1)
+    u = jnp.asarray(_DIRS)[_gumbel_pick(u_pick[1, :4], d_ok)[0]]
+    node_id = lambda ij: ij[..., 0] * (sc.grid + 1) + ij[..., 1]
+    visited = jax.nn.one_hot(node_id(node), (sc.grid + 1) ** 2, dtype=bool)
+    used = jax.nn.one_hot(lm0, ok.shape[0], dtype=bool)
+
+    def hop(carry, inp):
+        node, u, used, visited, found = carry
+        m, u_m = inp
+        final, active = m + 1 == n_sub, m + 1 <= n_sub
+        delta = corner - node[None, :]
+        h = jnp.sum(jnp.abs(delta), -1)
+        v = jnp.sign(delta)
+        lo = jnp.where(final, shape["final"][0], shape["hop"][0])
+        hi = jnp.where(final, shape["final"][1], shape["hop"][1])
+        cand = ok & ~used & ((delta[:, 0] == 0) | (delta[:, 1] == 0)) & (h >= lo) & (h <= hi)
+        fresh = ~jnp.all(v == -u[None], -1) & ~visited[node_id(jnp.maximum(corner, 0))]
+        cand &= jnp.where(h > 0, fresh, final)
+        pick, any_c = _gumbel_pick(u_m, cand, jnp.where(h == 0, np.log(shape["w_stay"]), 0.0))
+        moved = h[pick] > 0
+        new_node = jnp.where(active, corner[pick], node)
+        new_u = jnp.where(active & moved, v[pick], u)
+        carry = (new_node, new_u,
+                 used | (jax.nn.one_hot(pick, ok.shape[0], dtype=bool) & active),
+                 visited | (jax.nn.one_hot(node_id(new_node), visited.shape[0], dtype=bool)),
+                 found & (any_c | ~active))
+        return carry, (pick, new_node, new_u, jnp.where(moved, v[pick], 0), h[pick])
+
+    (_, _, _, _, found), (lms, nodes, dirs, hop_dir, hop_len) = jax.lax.scan(
+        hop, (node, u, used, visited, found), (jnp.arange(g_max), u_pick[2:]))
+    cat = lambda first, rest: jnp.concatenate([first[None], rest])
+    return cat(lm0, lms), cat(node, nodes), cat(u, dirs), hop_dir, hop_len, found
+
+
+def _densify(verts, vvalid, spacing: float, num_rows: int):
+    """Resample the polyline of the valid vertices [V, 3] every ≤ spacing m: rows [R, 3]."""
+    order = jnp.argsort(~vvalid, stable=True)
+    v, nv = verts[order], jnp.sum(vvalid)
+    seg = v[1:] - v[:-1]
+    length = jnp.linalg.norm(seg, axis=-1)
+    live = (jnp.arange(seg.shape[0]) < nv - 1) & (length > 1e-3)
+    count = jnp.where(live, jnp.ceil(length / spacing), 0).astype(jnp.int32)
+    cum = jnp.cumsum(count)
+    r = jnp.arange(num_rows)
+    k = jnp.clip(jnp.sum(cum[None, :] < r[:, None], -1), 0, seg.shape[0] - 1)
+    start = cum[k] - count[k]
+    frac = jnp.clip((r - start) / jnp.maximum(count[k], 1), 0.0, 1.0)
+    rows = v[k] + frac[:, None] * seg[k]
+    total = 1 + cum[-1]
+    last = v[jnp.maximum(nv - 1, 0)]
+    rows = jnp.where((r == 0)[:, None], v[0], jnp.where((r < total)[:, None], rows, last))
+    return rows, total, live, seg
+
+
+def _expert_cost(live, seg, yaw0, preset: str):
+    """Upper estimate of the expert's actions along the route's segments [V−1, 3]."""
+    mo = motion(preset)
+    lh = jnp.linalg.norm(seg[:, :2], axis=-1)
+    horiz = live & (lh > 1e-3)
+    heading = jnp.arctan2(seg[:, 1], seg[:, 0])
+    k = jnp.arange(seg.shape[0])
+    last = jax.lax.cummax(jnp.where(horiz, k, -1))  # latest horizontal segment <= k
+    prev_k = jnp.concatenate([jnp.full((1,), -1), last[:-1]])
+    prev = jnp.where(prev_k >= 0, heading[jnp.maximum(prev_k, 0)], yaw0)
+    turns = jnp.round(jnp.abs(actions.wrap_angle(heading - prev)) / mo["turn"])
+    fwd = jnp.ceil(lh / mo["fwd"][0][0]) + 1.0
+    vert = jnp.ceil(jnp.abs(seg[:, 2]) / mo["vstep"])
+    return 1.0 + jnp.sum(jnp.where(horiz, turns + fwd, 0.0) + jnp.where(live, vert, 0.0))
+
+
+_NU = 8  # scalar uniforms of a candidate (u[0..7]), then 2G+3 phrasing draws, then picks
+
+
+def num_uniforms(cfg: EnvConfig) -> int:
+    g, s = cfg.task.max_subgoals, cfg.scene.num_objects
+    return _NU + 2 * g + 3 + (g + 2) * s
+
+
+def _candidate(u, scene: Scene, cfg: EnvConfig):
+    """One candidate episode from uniforms ``u`` [num_uniforms] and whether it is valid.
+
+    (One uniform block per episode instead of many PRNG calls keeps compiles short.)
+    """
+    t, sc, mo = cfg.task, cfg.scene, motion(cfg.preset)
+    g_max, pitch, shape = t.max_subgoals, sc.pitch, ROUTE_SHAPE[cfg.preset]
+    n_var = 2 * g_max + 3
+    variants = jnp.floor(u[_NU:_NU + n_var] * 65536).astype(jnp.int32)
+    u_pick = u[_NU + n_var:].reshape(g_max + 2, sc.num_objects)
+    # P(n sub-goals) ∝ decay^(n − min), by inverting the CDF.
+    w = shape["decay"] ** np.arange(t.max_subgoals - t.min_subgoals + 1)
+    cdf = np.cumsum(w / w.sum())[:-1]
+    n_sub = t.min_subgoals + jnp.sum(u[0] > jnp.asarray(cdf, jnp.float32))
+    lms, nodes, u_in, hop_dir, hop_len, found = _hops(u_pick, scene, cfg, n_sub)
+    node_xy = nodes.astype(jnp.float32) * pitch  # [G+1, 2]
+    # Start on the street behind the first sub-goal (a whole block = an intersection).
+    lo, hi = shape["start"]
+    d = pitch * jnp.where(u[1] < shape["p_node"], 1.0, lo + (hi - lo) * u[2])
+    start_xy = node_xy[0] - u_in[0].astype(jnp.float32) * d
+    z0, zc = t.altitude_min + (t.altitude_max - t.altitude_min) * u[3:5]
+    n_turns = int(round(2 * np.pi / mo["turn"]))
+    yaw0 = actions.wrap_angle(jnp.floor(u[5] * n_turns) * mo["turn"])
+    # Goal: above the landmark (approach along a street to its axis) or beside it.
+    gl, gnode, gu = lms[n_sub], node_xy[n_sub], u_in[n_sub].astype(jnp.float32)
+    c = scene.center[gl]
+    q = jnp.sign(c[:2] - gnode)
+    ahead = jnp.sum(q * gu) > 0  # landmark on the far side along the travel axis
+    axis_x = jnp.where(ahead, gu[0] != 0, gu[0] == 0)
+    p1 = jnp.where(axis_x, jnp.stack([c[0], gnode[1]]), jnp.stack([gnode[0], c[1]]))
+    zg = c[2] + scene.half[gl, 2] + t.goal_height_above
+    above_ok = ~scene_lib.segment_blocked(scene, jnp.append(p1, zg), jnp.append(c[:2], zg),
+                                          cfg.collision_margin)
+    above = above_ok & (u[6] < 0.6)
+    goal = jnp.where(above, jnp.append(c[:2], zg), jnp.append(p1, zc))
+    # Vertices: start, start at z_c, route nodes, approach point, then the vertical leg and
+    # the final leg over the landmark when the goal is above it.
+    m_idx = jnp.arange(g_max + 1)
+    verts = jnp.concatenate([
+        jnp.stack([jnp.append(start_xy, z0), jnp.append(start_xy, zc)]),
+        jnp.concatenate([node_xy, jnp.full((g_max + 1, 1), zc)], -1),
+        jnp.stack([jnp.append(p1, zc), jnp.append(p1, zg), jnp.append(c[:2], zg)])])
+    vvalid = jnp.concatenate([jnp.ones(2, bool), m_idx <= n_sub,
+                              jnp.stack([jnp.asarray(True), above, above])])
+    ref, ref_len, live, seg = _densify(
+        verts, vvalid, ROUTE_SHAPE[cfg.preset]["spacing"], t.max_ref_len)
+    cost = _expert_cost(live, seg, yaw0, cfg.preset)
+    # Instruction: the move at sub-goal m follows from u_in[m] and the hop direction.
+    sub_valid = m_idx[:g_max] < n_sub
+    u_m, v_m = u_in[:g_max], hop_dir
+    move = jnp.where(hop_len == 0, ARRIVE, jnp.where(jnp.all(u_m == v_m, -1), PASS, TURN))
+    side = _cross(u_m.astype(jnp.float32), scene.center[lms[:g_max], :2] - node_xy[:g_max])
+    left = jnp.where(move == TURN, _cross(u_m, v_m) > 0, side > 0)
+    move_dir = jnp.where(left, language.LEFT, language.RIGHT)
+    move_lm = jax.vmap(language.describe)(scene.category[lms[:g_max]], scene.color[lms[:g_max]])
+    open_kind = jnp.where(zc - z0 > mo["vstep"], 1, jnp.where(z0 - zc > mo["vstep"], 2, 0))
+    vertical = jnp.where(zg - zc > mo["vstep"], G_CLIMB,
+                         jnp.where(zc - zg > mo["vstep"], G_LOWER, G_ABOVE))
+    neutral = u[7] < 0.4
+    goal_kind = jnp.where(above, jnp.where(neutral, G_ABOVE, vertical), G_BESIDE)
+    args = (open_kind, move, move_dir, move_lm, sub_valid, goal_kind,
+            language.describe(scene.category[gl], scene.color[gl]), t.max_tokens)
+    # Drawn phrasings, or all-shortest ones when those do not fit (one batched render).
+    both = jnp.stack([variants, jnp.zeros_like(variants)])
+    ids, mask, need = jax.vmap(lambda v: language.instruction(v, *args))(both)
+    use_short = need[0] > t.max_tokens
+    tokens = jnp.where(use_short, ids[1], ids[0])
+    token_mask = jnp.where(use_short, mask[1], mask[0])
+    need_s = need[1]
+    s = scene.category.shape[0]
+    mention = jnp.any(jax.nn.one_hot(lms, s, dtype=bool) & (m_idx <= n_sub)[:, None], 0)
+    subgoals = jnp.concatenate([node_xy[:g_max], jnp.full((g_max, 1), zc)], -1)
+    valid = (found & (ref_len <= t.max_ref_len) & (need_s <= t.max_tokens)
+             & (jnp.linalg.norm(goal[:2] - start_xy) > t.min_start_goal)
+             & (cost <= cfg.max_steps - 2))
+    episode = Episode(
+        scene=scene, start_pose=jnp.append(jnp.append(start_xy, z0), yaw0), goal=goal,
+        subgoals=jnp.where(sub_valid[:, None], subgoals, 0.0), subgoal_valid=sub_valid,
+        reference=ref, reference_len=jnp.minimum(ref_len, t.max_ref_len).astype(jnp.int32),
+        tokens=tokens.astype(jnp.int32), token_mask=token_mask, mention_mask=mention,
+        target=gl.astype(jnp.int32))
+    return episode, valid
+
+
+def scene_from_seed(seed, env_cfg: EnvConfig) -> Scene:
+    """The scene of integer ``seed`` (traced or not)."""
+    key = jax.random.fold_in(jax.random.PRNGKey(_SCENE_ROOT), seed)
+    return scene_lib.generate_scene(key, env_cfg.scene)
+
+
+def _split_scenes(split: str, env_cfg: EnvConfig) -> tuple[int, int]:
+    if split not in SPLITS:
+        raise ValueError(f"split: unknown split {split!r}; expected one of {SPLITS}")
+    t = env_cfg.task
+    n = t.num_train_scenes if split in ("train", "val_seen") else t.num_eval_scenes
+    return _SCENE_BASE[split], n
+
+
+def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene | None = None):
+    """:func:`sample_episode` plus whether any of the candidates was valid (bool [])."""
+    validate_task_config(env_cfg)
+    if scene is None:  # a training scene: never a val_unseen / test one
+        key, key_scene = jax.random.split(key)
+        scene = scene_from_seed(jax.random.randint(key_scene, (), 0, env_cfg.task.num_train_scenes),
+                                env_cfg)
+    u = jax.random.uniform(key, (NUM_CANDIDATES, num_uniforms(env_cfg)), minval=1e-6,
+                           maxval=1.0 - 1e-6)
+    eps, ok = jax.vmap(lambda ui: _candidate(ui, scene, env_cfg))(u)
+    pick = jnp.argmax(ok)
+    return jax.tree.map(lambda x: x[pick], eps), jnp.any(ok)
+
+
+def sample_episode(key: jax.Array, env_cfg: EnvConfig, scene: Scene | None = None) -> Episode:
+    """One episode (pure, jittable, vmappable over keys); a training scene when None."""
+    return sample_episode_and_valid(key, env_cfg, scene)[0]
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(env_cfg: EnvConfig):
+    return jax.jit(jax.vmap(lambda scene, key: sample_episode_and_valid(key, env_cfg, scene)))
+
+
+@functools.lru_cache(maxsize=None)
+def _scene_fn(env_cfg: EnvConfig):
+    return jax.jit(lambda seed: scene_from_seed(seed, env_cfg))
+
+
+def sample_episodes(keys, scenes: Scene, env_cfg: EnvConfig):
+    """Batched :func:`sample_episode_and_valid` over keys [B] and scenes [B] (cached jit)."""
+    validate_task_config(env_cfg)
+    return _batched(env_cfg)(scenes, keys)
+
+
+def split_keys(split: str, num_episodes: int, env_cfg: EnvConfig):
+    """Fixed scene seeds [B] and episode keys [B] of a split's first ``num_episodes``."""
+    base, n_scenes = _split_scenes(split, env_cfg)
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    idx = np.arange(num_episodes)
+    root = jax.random.fold_in(jax.random.PRNGKey(_EPISODE_ROOT), _STREAM[split])
+    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(idx))
+    return jnp.asarray(base + idx % n_scenes, jnp.int32), keys
+
+
+def make_split(split: str, num_episodes: int, env_cfg: EnvConfig, with_valid: bool = False):
+    """The split's fixed episodes, batched (leading axis B = num_episodes); with
+    ``with_valid`` also [B] bool, whether a valid candidate route was found."""
+    validate_task_config(env_cfg)
+    seeds, keys = split_keys(split, num_episodes, env_cfg)
+    # Each distinct scene is generated once (unbatched), then gathered per episode.
+    uniq, inv = np.unique(np.asarray(seeds), return_inverse=True)
+    scenes = [_scene_fn(env_cfg)(jnp.asarray(sd, jnp.int32)) for sd in uniq]
+    scenes = jax.tree.map(lambda *xs: jnp.stack(xs)[jnp.asarray(inv)], *scenes)
+    eps, ok = sample_episodes(keys, scenes, env_cfg)
+    return (eps, ok) if with_valid else eps
+
+
+def sample_split_episodes(key, split: str, num_episodes: int, env_cfg: EnvConfig) -> Episode:
+    """Random episodes [B] on the split's scenes (jittable; fresh routes from ``key``)."""
+    base, n_scenes = _split_scenes(split, env_cfg)
+    k_scene, k_ep = jax.random.split(key)
+    seeds = base + jax.random.randint(k_scene, (num_episodes,), 0, n_scenes)
+    fn = lambda s, k: sample_episode(k, env_cfg, scene_from_seed(s, env_cfg))
+    return jax.vmap(fn)(seeds, jax.random.split(k_ep, num_episodes))
+
+
+def instruction_text(episode_tokens, mask=None) -> str:
+    """Decoded instruction of one episode's tokens [N]."""
+    return language.default_vocabulary().decode(np.asarray(episode_tokens),
+                                                None if mask is None else np.asarray(mask))
+
+
+# ----------------------------------------------------------------------------- expert
+
+
+class ExpertCarry(NamedTuple):
+    """idx: reference row of the corner being flown to; prev: the corner left behind."""
+
+    idx: jnp.ndarray
+    prev: jnp.ndarray
+
+
+def _corners(ref, ref_len):
+    """[R] bool: rows where the polyline changes direction, plus the last valid row."""
+    r = jnp.arange(ref.shape[0])
+    d_in = ref - jnp.roll(ref, 1, 0)
+    d_out = jnp.roll(ref, -1, 0) - ref
+    unit = lambda d: d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-6)
+    bend = jnp.sum(unit(d_in) * unit(d_out), -1) < 0.999
+    return ((r >= 1) & (r < ref_len - 1) & bend) | (r == ref_len - 1)
+
+
+def _next_corner(corner, idx, ref_len):
+    later = corner & (jnp.arange(corner.shape[0]) > idx)
+    return jnp.where(jnp.any(later), jnp.argmax(later), ref_len - 1).astype(jnp.int32)
+
+
+def expert_init(episode: Episode) -> ExpertCarry:
+    """Carry at the start pose: heading for the first corner of the reference."""
+    corner = _corners(episode.reference, episode.reference_len)
+    return ExpertCarry(_next_corner(corner, 0, episode.reference_len), jnp.zeros((), jnp.int32))
+
+
+def _leg(pose, ref, idx, prev, mo):
+    """Along-leg remaining distance, leg heading, vertical error and arrival of leg prev→idx."""
+    tgt, src = ref[idx], ref[prev]
+    leg = tgt[:2] - src[:2]
+    lh = jnp.linalg.norm(leg)
+    unit = leg / jnp.maximum(lh, 1e-6)
+    along = jnp.sum((tgt[:2] - pose[:2]) * unit)
+    offset = _cross(unit, pose[:2] - tgt[:2])  # > 0: left of the leg line
+    dz = tgt[2] - pose[2]
+    flat = lh < 1e-3  # vertical leg
+    arrived = (jnp.abs(dz) <= 0.5 * mo["vstep"] + 1e-3) & (
+        flat | (along <= 0.5 * mo["fwd"][-1][0] + 1e-3))
+    return along, jnp.arctan2(unit[1], unit[0]), dz, flat, arrived, offset
+
+
+def expert_step(carry: ExpertCarry, pose: jnp.ndarray, episode: Episode,
+                preset: str) -> tuple[ExpertCarry, jnp.ndarray]:
+    """Next expert action from the TRUE pose [4] (x, y, z, yaw).
+
+    Legs of the reference (between direction changes) are flown one at a time:
+    match the target altitude (up/down) first, then turn toward the leg heading
+    when the yaw error exceeds half a turn increment, side-step back onto the leg
+    line if off it by more than half a side step + 0.5 m, else fly the largest
+    forward step that does not pass the corner by more than half the smallest
+    step; STOP once the final row is reached (≤ half a step along the leg and
+    ≤ half a vertical step in z).
+    """
+    mo = motion(preset)
+    ref, n = episode.reference, episode.reference_len
+    corner = _corners(ref, n)
+
+    def cond(c):
+        return (c.idx < n - 1) & _leg(pose, ref, c.idx, c.prev, mo)[4]
+
+    carry = jax.lax.while_loop(cond, lambda c: ExpertCarry(_next_corner(corner, c.idx, n), c.idx),
+                               carry)
+    along, heading, dz, flat, arrived, offset = _leg(pose, ref, carry.idx, carry.prev, mo)
+    err = actions.wrap_angle(heading - pose[3])
+    fwd = jnp.asarray(mo["fwd"][-1][1], jnp.int32)
+    for dist, a in reversed(mo["fwd"][:-1]):
+        fwd = jnp.where(dist <= along + 0.5 * mo["fwd"][-1][0] + 1e-3, a, fwd)
+    # Side-steps only re-centre a pose that drifted off the leg line (non-kinematic
+    # dynamics); kinematic corners leave at most half a forward step, below this bound.
+    drift = jnp.abs(offset) > 0.5 * mo["side"] + 0.5
+    act = jnp.where(drift, jnp.where(offset > 0, 7, 6), fwd)
+    act = jnp.where(jnp.abs(err) > 0.5 * mo["turn"] + 1e-3, jnp.where(err > 0, 2, 3), act)
+    act = jnp.where(jnp.abs(dz) > 0.5 * mo["vstep"] + 1e-3, jnp.where(dz > 0, 4, 5), act)
+    act = jnp.where((carry.idx >= n - 1) & arrived, actions.STOP, act)
+    return carry, act.astype(jnp.int32)
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def baseline_action_fn(name: str, preset: str):
+    """``(key, t) -> action`` of a baseline: 'random' (uniform over all actions),
+    'stop' (stops at the start) or 'forward' (the smallest forward step, never stops)."""
+    n = actions.num_actions(preset)
+    fns = {"random": lambda key, t: jax.random.randint(key, (), 0, n),
+           "stop": lambda key, t: jnp.asarray(actions.STOP, jnp.int32),
+           "forward": lambda key, t: jnp.asarray(motion(preset)["fwd"][-1][1], jnp.int32)}
+    if name not in fns:
+        raise ValueError(f"baseline: unknown baseline {name!r}; expected one of {tuple(fns)}")
+    return fns[name]
+
+
+def action_policy(action_fn):
+    """Wrap ``(key, t) -> action`` as a :func:`simulate` policy (empty carry)."""
+    return lambda carry, pose, key, t: (carry, action_fn(key, t))
+
+
+def expert_policy(episode: Episode, preset: str):
+    """``(init_carry, policy_fn)`` of the expert for :func:`simulate`."""
+    return expert_init(episode), lambda c, pose, key, t: expert_step(c, pose, episode, preset)
+
+
+def simulate(episode: Episode, policy_fn, preset: str, max_steps: int, key=None,
+             init_carry=(), margin: float = 1.0) -> dict:
+    """Kinematic roll-out: ``policy_fn(carry, pose [4], key, t) -> (carry, action)``.
+
+    A move whose segment enters a box inflated by ``margin`` (or ends below
+    ``margin`` above the ground) is blocked: the pose stays and a collision is
+    counted. STOP ends the episode (it counts as an action). Returns positions
+    [max_steps+1, 3] (row i after action i, the final one repeated), num_steps [],
+    collisions [], actions [max_steps].
+    """
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    def body(state, t):
+        pose, carry, done, n, hits = state
+        carry2, a = policy_fn(carry, pose, jax.random.fold_in(key, t), t)
+        a = jnp.where(done, actions.STOP, a).astype(jnp.int32)
+        new = actions.target_pose(pose, a, preset)
+        blocked = (scene_lib.segment_blocked(episode.scene, pose[:3], new[:3], margin)
+                   | (new[2] < margin)) & ~done
+        pose2 = jnp.where(blocked | done, pose, new)
+        live = ~done
+        carry = jax.tree.map(lambda x, y: jnp.where(live, x, y), carry2, carry)
+        state = (pose2, carry, done | (a == actions.STOP), n + live, hits + blocked)
+        return state, (pose2[:3], a)
+
+    pose0 = episode.start_pose.astype(jnp.float32)
+    init = (pose0, init_carry, jnp.asarray(False), jnp.asarray(0, jnp.int32),
+            jnp.asarray(0, jnp.int32))
+    (_, _, _, n, hits), (pos, acts) = jax.lax.scan(body, init, jnp.arange(max_steps))
+    return {"positions": jnp.concatenate([pose0[None, :3], pos]), "num_steps": n,
+            "collisions": hits, "actions": acts}
+
+
+def route_length(episode: Episode) -> jnp.ndarray:
+    """Length (m) of the reference polyline."""
+    seg = jnp.linalg.norm(episode.reference[1:] - episode.reference[:-1], axis=-1)
+    return jnp.sum(jnp.where(jnp.arange(seg.shape[0]) < episode.reference_len - 1, seg, 0.0))
+
+
+def report(split_name: str, env_cfg: EnvConfig, num_episodes: int, seed: int = 0) -> dict:
+    """Expert and baseline metrics of a split under kinematic dynamics (percent / metres)."""
+    episodes, ok = make_split(split_name, num_episodes, env_cfg, with_valid=True)
+    preset, steps, margin = env_cfg.preset, env_cfg.max_steps, env_cfg.collision_margin
+    aerial = env_cfg.protocol == "aerialvln"
+
+    def score(roll, ep):
+        ref = (ep.reference, ep.reference_len) if aerial else (None, None)
+        return metrics.episode_metrics(roll["positions"], roll["num_steps"], ep.goal, *ref,
+                                       protocol=env_cfg.protocol,
+                                       success_radius=env_cfg.success_radius)
+
+    def run(ep, key, name):
+        if name == "expert":
+            carry, fn = expert_policy(ep, preset)
+        else:
+            carry, fn = (), action_policy(baseline_action_fn(name, preset))
+        roll = simulate(ep, fn, preset, steps, key, carry, margin)
+        return score(roll, ep), roll["num_steps"], roll["collisions"]
+
+    out = {"split": split_name, "preset": preset, "episodes": num_episodes,
+           "valid_routes": float(jnp.mean(ok)),
+           "route_length_m": float(jnp.mean(jax.vmap(route_length)(episodes))),
+           "start_goal_m": float(jnp.mean(jnp.linalg.norm(
+               episodes.goal[:, :2] - episodes.start_pose[:, :2], axis=-1))),
+           "subgoals": float(jnp.mean(jnp.sum(episodes.subgoal_valid, -1)))}
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+    for name in ("expert", "random", "stop", "forward"):
+        fn = jax.jit(jax.vmap(functools.partial(run, name=name)))
+        m, n, hits = fn(episodes, keys)
+        row = {k: float(v) for k, v in metrics.aggregate(m).items()}
+        row.update(mean_steps=float(jnp.mean(n)), collisions=float(jnp.mean(hits)))
+        if name == "expert":
+            out["expert"] = row
+        else:
+            out.setdefault("baselines", {})[name] = row
+    return out

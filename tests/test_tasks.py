@@ -1,0 +1,235 @@
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from s2d_jax.configs import AERIALVLN_ENV, OPENFLY_ENV, TaskConfig
+from s2d_jax.envs import language, metrics, semantics, tasks
+from s2d_jax.envs import scene as scene_lib
+from s2d_jax.envs.types import Episode, Scene
+
+B = 16  # one compiled batch size per preset
+
+
+def _np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def _rollout(eps, cfg):
+    def one(ep):
+        carry, fn = tasks.expert_policy(ep, cfg.preset)
+        roll = tasks.simulate(ep, fn, cfg.preset, cfg.max_steps, None, carry,
+                              cfg.collision_margin)
+        ref = (ep.reference, ep.reference_len) if cfg.protocol == "aerialvln" else (None, None)
+        m = metrics.episode_metrics(roll["positions"], roll["num_steps"], ep.goal, *ref,
+                                    protocol=cfg.protocol)
+        return m, roll["num_steps"], roll["collisions"]
+
+    return _np(jax.jit(jax.vmap(one))(eps))
+
+
+@pytest.fixture(scope="module")
+def openfly():
+    eps, ok = tasks.make_split("val_unseen", B, OPENFLY_ENV, with_valid=True)
+    return OPENFLY_ENV, _np(eps), np.asarray(ok), _rollout(eps, OPENFLY_ENV)
+
+
+@pytest.fixture(scope="module")
+def aerial():
+    cfg = AERIALVLN_ENV
+    eps, ok = tasks.make_split("test", 8, cfg, with_valid=True)
+    return cfg, _np(eps), np.asarray(ok), _rollout(eps, cfg)
+
+
+def _one(eps, b):
+    return jax.tree.map(lambda x: x[b], eps)
+
+
+@pytest.mark.parametrize("which", ["openfly", "aerial"])
+def test_shapes_and_basic_invariants(which, request):
+    cfg, eps, ok, _ = request.getfixturevalue(which)
+    t, n = cfg.task, eps.start_pose.shape[0]
+    assert ok.all()
+    assert eps.reference.shape == (n, t.max_ref_len, 3) and eps.tokens.shape == (n, t.max_tokens)
+    assert eps.subgoals.shape == (n, t.max_subgoals, 3) and eps.tokens.dtype == np.int32
+    assert eps.mention_mask.shape == (n, cfg.scene.num_objects)
+    n_sub = eps.subgoal_valid.sum(-1)
+    assert np.all((n_sub >= t.min_subgoals) & (n_sub <= t.max_subgoals))
+    # Start strictly farther than min_start_goal (> success radius) from the goal.
+    assert np.all(np.linalg.norm(eps.goal[:, :2] - eps.start_pose[:, :2], axis=-1)
+                  > t.min_start_goal)
+    # Yaw a multiple of the turn increment (30° / 15°).
+    inc = tasks.motion(cfg.preset)["turn"]
+    k = eps.start_pose[:, 3] / inc
+    np.testing.assert_allclose(k, np.round(k), atol=1e-4)
+    # Reference: row 0 the start, last valid row the goal, within R rows.
+    rows = np.arange(n)
+    np.testing.assert_allclose(eps.reference[:, 0], eps.start_pose[:, :3], atol=1e-4)
+    np.testing.assert_allclose(eps.reference[rows, eps.reference_len - 1], eps.goal, atol=1e-4)
+    assert np.all(eps.reference_len <= t.max_ref_len)
+
+
+@pytest.mark.parametrize("which", ["openfly", "aerial"])
+def test_route_never_enters_a_box(which, request):
+    cfg, eps, _, _ = request.getfixturevalue(which)
+    rows = jax.vmap(scene_lib.segment_blocked, in_axes=(None, 0, 0, None))
+    hit = jax.jit(jax.vmap(rows, in_axes=(0, 0, 0, None)))(
+        eps.scene, eps.reference[:, :-1], eps.reference[:, 1:], cfg.collision_margin)
+    live = np.arange(eps.reference.shape[1] - 1)[None] < (eps.reference_len[:, None] - 1)
+    assert not np.any(np.asarray(hit) & live)
+    inside = jax.jit(jax.vmap(scene_lib.point_in_boxes, in_axes=(0, 0, None)))(
+        eps.scene, eps.goal, cfg.collision_margin)
+    assert not np.any(np.asarray(inside))
+
+
+def _phrase(scene, s):
+    return f"{semantics.COLORS[scene.color[s]]} {semantics.CATEGORIES[scene.category[s]]}"
+
+
+@pytest.mark.parametrize("which", ["openfly", "aerial"])
+def test_instruction_mentions_and_relations(which, request):
+    cfg, eps, _, _ = request.getfixturevalue(which)
+    pitch = cfg.scene.pitch
+    for b in range(eps.start_pose.shape[0]):
+        ep = _one(eps, b)
+        sc = ep.scene
+        text = tasks.instruction_text(ep.tokens, ep.token_mask)
+        lm = sc.valid & (sc.category >= 1)
+        mentioned = np.flatnonzero(ep.mention_mask)
+        assert np.all(lm[mentioned]) and ep.mention_mask[ep.target]
+        pairs = list(zip(sc.category[lm], sc.color[lm], strict=True))
+        for s in mentioned:  # colour + category named, and unique in the scene
+            assert f"the {_phrase(sc, s)}" in text, (text, _phrase(sc, s))
+            assert pairs.count((sc.category[s], sc.color[s])) == 1
+        assert mentioned.size == ep.subgoal_valid.sum() + 1
+        clauses = [language.tokenize(c) for c in text.rstrip(".").split("then")]
+        n_sub = int(ep.subgoal_valid.sum())
+        assert len(clauses) == n_sub + 2 and _phrase(sc, ep.target) in " ".join(clauses[-1])
+        corner = np.asarray(scene_lib.landmark_corner(sc, cfg.scene))
+        ref = ep.reference[: int(ep.reference_len)]
+        for m in range(n_sub):
+            node = ep.subgoals[m, :2]
+            s = [s for s in mentioned if s != ep.target and np.all(corner[s] * pitch == node)]
+            assert len(s) == 1
+            s = s[0]
+            words = clauses[m + 1]
+            assert _phrase(sc, s) in " ".join(words)
+            r = int(np.argmin(np.linalg.norm(ref[:, :2] - node, axis=-1)))
+            d_in, d_out = ref[r, :2] - ref[r - 1, :2], ref[r + 1, :2] - ref[r, :2]
+            said = "left" if "left" in words else "right" if "right" in words else None
+            if "turn" in words:  # turn direction from the route geometry
+                cross = d_in[0] * d_out[1] - d_in[1] * d_out[0]
+                assert abs(cross) > 1e-3 and said == ("left" if cross > 0 else "right")
+            elif said is not None:  # passed on one side while going straight
+                rel = sc.center[s, :2] - node
+                assert abs(d_in[0] * d_out[1] - d_in[1] * d_out[0]) < 1e-3
+                side = d_in[0] * rel[1] - d_in[1] * rel[0]
+                assert said == ("left" if side > 0 else "right")
+            else:  # "fly to the ...": the goal landmark sits at this last intersection
+                assert m == n_sub - 1 and np.all(corner[ep.target] * pitch == node)
+
+
+def test_determinism_and_splits(openfly):
+    cfg, eps, _, _ = openfly
+    again = _np(tasks.make_split("val_unseen", B, cfg))
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(eps), strict=True):
+        np.testing.assert_array_equal(a, b)
+    seeds = {s: set(np.asarray(tasks.split_keys(s, B, cfg)[0]).tolist()) for s in tasks.SPLITS}
+    assert seeds["train"] == seeds["val_seen"]
+    for a, b in (("train", "val_unseen"), ("train", "test"), ("val_unseen", "test")):
+        assert not seeds[a] & seeds[b]
+    train, seen = _np(tasks.make_split("train", B, cfg)), _np(tasks.make_split("val_seen", B, cfg))
+    np.testing.assert_array_equal(train.scene.center, seen.scene.center)  # same scenes
+    assert not np.allclose(train.start_pose, seen.start_pose)  # new episodes
+    with pytest.raises(ValueError, match="'val_hidden'"):
+        tasks.make_split("val_hidden", 2, cfg)
+
+
+def test_sample_episode_key_determinism(openfly):
+    cfg, eps, _, _ = openfly
+    keys = jax.random.split(jax.random.PRNGKey(9), B)
+    keys = keys.at[1].set(keys[0])  # episodes 0 and 1: same key, same scene
+    scenes = jax.tree.map(lambda x: jnp.asarray(x).at[1].set(x[0]), eps.scene)
+    out, ok = _np(tasks.sample_episodes(keys, scenes, cfg))
+    assert ok.all()
+    np.testing.assert_array_equal(out.tokens[0], out.tokens[1])
+    np.testing.assert_array_equal(out.reference[0], out.reference[1])
+    assert not np.array_equal(out.reference[0], eps.reference[0])  # other key, other route
+
+
+@pytest.mark.parametrize("which", ["openfly", "aerial"])
+def test_expert_succeeds_without_collisions(which, request):
+    cfg, eps, _, (m, steps, hits) = request.getfixturevalue(which)
+    assert m["success"].mean() >= 0.98
+    assert np.all(hits == 0) and np.all(steps <= cfg.max_steps)
+    assert np.all(m["ne"][m["success"] > 0] < 10.0)
+    if cfg.protocol == "aerialvln":
+        assert m["ndtw"].mean() > 0.8
+
+
+# ----------------------------------------------------------------------------- hand-made
+
+
+def _toy_episode(start, rows, box_center=(100.0, 0.0, 5.0), r_max=8):
+    scene = Scene(center=jnp.asarray([box_center, [0.0, 0.0, -1e4]], jnp.float32),
+                  half=jnp.asarray([[1.0, 5.0, 5.0], [0.0, 0.0, 0.0]], jnp.float32),
+                  category=jnp.zeros(2, jnp.int32), color=jnp.zeros(2, jnp.int32),
+                  valid=jnp.asarray([True, False]))
+    ref = np.zeros((r_max, 3), np.float32)
+    ref[: len(rows)] = rows
+    ref[len(rows):] = rows[-1]
+    return Episode(scene=scene, start_pose=jnp.asarray(start, jnp.float32),
+                   goal=jnp.asarray(rows[-1], jnp.float32), subgoals=jnp.zeros((1, 3)),
+                   subgoal_valid=jnp.zeros(1, bool), reference=jnp.asarray(ref),
+                   reference_len=jnp.asarray(len(rows), jnp.int32),
+                   tokens=jnp.zeros(4, jnp.int32), token_mask=jnp.zeros(4, bool),
+                   mention_mask=jnp.zeros(2, bool), target=jnp.asarray(0, jnp.int32))
+
+
+@pytest.mark.parametrize("preset, expected", [
+    # climb 4 -> 10 m (3 m steps: 7, 10), turn right 3 x 30°, forward 9 + 9 + 3 (the last
+    # passes x = 20 by 1 m < 1.5 m), stop.
+    ("openfly", [4, 4, 3, 3, 3, 9, 9, 1, 0]),
+    # climb 2 m x 3, turn right 6 x 15°, forward 5 m x 4, stop.
+    ("aerialvln", [4, 4, 4] + [3] * 6 + [1] * 4 + [0]),
+])
+def test_expert_hand_made_route(preset, expected):
+    ep = _toy_episode([0.0, 0.0, 4.0, math.pi / 2],
+                      [[0, 0, 4], [0, 0, 10], [10, 0, 10], [20, 0, 10]])
+    carry, fn = tasks.expert_policy(ep, preset)
+    out = tasks.simulate(ep, fn, preset, 16, None, carry)
+    n = len(expected)
+    assert np.asarray(out["actions"][:n]).tolist() == expected
+    assert int(out["num_steps"]) == n and int(out["collisions"]) == 0
+    final = np.asarray(out["positions"][n])
+    np.testing.assert_allclose(final, [21.0 if preset == "openfly" else 20.0, 0, 10], atol=1e-3)
+
+
+def test_simulate_blocks_moves_into_boxes():
+    # Box x in [5, 7] inflated by 1 m -> [4, 8]: forward 3 m reaches x = 3, then 3 -> 6 is
+    # blocked twice (pose stays); 3 steps, 2 collisions.
+    ep = _toy_episode([0.0, 0.0, 5.0, 0.0], [[0, 0, 5], [30, 0, 5]], box_center=(6.0, 0.0, 5.0))
+    policy = tasks.action_policy(tasks.baseline_action_fn("forward", "openfly"))
+    out = tasks.simulate(ep, policy, "openfly", 3, jax.random.PRNGKey(0), (), 1.0)
+    np.testing.assert_allclose(np.asarray(out["positions"])[:, 0], [0, 3, 3, 3])
+    assert int(out["collisions"]) == 2 and int(out["num_steps"]) == 3
+    stop = tasks.action_policy(tasks.baseline_action_fn("stop", "openfly"))
+    out = tasks.simulate(ep, stop, "openfly", 3, jax.random.PRNGKey(0), (), 1.0)
+    assert int(out["num_steps"]) == 1 and np.allclose(np.asarray(out["positions"])[:, 0], 0)
+    rnd = tasks.baseline_action_fn("random", "aerialvln")
+    acts = jax.vmap(lambda k: rnd(k, 0))(jax.random.split(jax.random.PRNGKey(1), 64))
+    assert np.all((np.asarray(acts) >= 0) & (np.asarray(acts) < 8))
+    with pytest.raises(ValueError, match="'greedy'"):
+        tasks.baseline_action_fn("greedy", "openfly")
+
+
+def test_bad_task_config():
+    bad = dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_subgoals=3, max_subgoals=2))
+    with pytest.raises(ValueError, match="min_subgoals"):
+        tasks.make_split("train", 2, bad)
+    bad = dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_start_goal=10.0))
+    with pytest.raises(ValueError, match="min_start_goal"):
+        tasks.sample_episode(jax.random.PRNGKey(0), bad)
