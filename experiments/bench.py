@@ -118,14 +118,18 @@ def bench_policy(cfg, b, steps, repeats):
 
 def bench_training(cfg, which, repeats):
     """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s."""
-    from s2d_jax.rl import bc, clip, rollout
+    from s2d_jax.envs import language
+    from s2d_jax.rl import clip, rollout
     from s2d_jax.rl.train import make_train
 
     trainer = make_train(cfg)
-    g, m, t = cfg.grpo.episodes_per_iter, cfg.grpo.group_size, cfg.env.max_steps
+    g, m = cfg.grpo.episodes_per_iter, cfg.grpo.group_size
+    t = cfg.grpo.horizon or cfg.env.max_steps
     key = jax.random.PRNGKey(5)
     params = trainer.init_params(key)
-    clip_params = clip.init_clip(key, cfg.env, cfg.clip)
+    cam = cfg.env.camera
+    clip_params = clip.init_clip(key, cfg.clip, language.default_vocabulary().size,
+                                 (cam.height, cam.width), cfg.env.task.max_tokens)
     out = {}
     agent_steps = g * m * t
     if "rollout" in which:
@@ -152,43 +156,21 @@ def bench_training(cfg, which, repeats):
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
     if "unfused" in which:
-        out["unfused_agent_steps_per_s"] = agent_steps / _unfused(trainer, cfg, params, key,
-                                                                  bc, rollout)
+        state = trainer.grpo_init(params, clip_params, key)
+        out["unfused_agent_steps_per_s"] = agent_steps / _unfused(trainer, state, key)
     return out
 
 
-def _unfused(trainer, cfg, params, key, bc, rollout):
-    """A PyTorch-style loop: one jitted call per env step and per policy step, then the update."""
-    g, m, t = cfg.grpo.episodes_per_iter, cfg.grpo.group_size, cfg.env.max_steps
-    env, policy = trainer.env, trainer.policy
-    episodes = rollout.repeat_episodes(tasks.sample_split_episodes(key, "train", g, cfg.env), m)
-    reset = jax.jit(jax.vmap(env.reset))
-    env_step = jax.jit(jax.vmap(env.step))
-    init = jax.jit(jax.vmap(policy.initial_carry, in_axes=(None, 0)))
-    pol_step = jax.jit(jax.vmap(policy.step, in_axes=(None, 0, 0)))
-    sample = jax.jit(lambda k, lg: jax.random.categorical(k, lg))
+def _unfused(trainer, state, key):
+    """The same GRPO iteration driven PyTorch-style: one jitted call per time step
+    (policy, env and reward for the whole batch) from a Python loop, then the update."""
+    def one_iteration(k):
+        roll = trainer.grpo_collect(state, k, python_loop=True)
+        return trainer.grpo_update(state, roll, k)[1]
 
-    def loss(p, obs, acts):
-        lg = bc.replay_logits(policy, p, obs)
-        return -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(lg), acts[..., None], -1))
-    grad = jax.jit(jax.grad(loss))
-
-    def one_iteration():
-        state = reset(jax.random.split(key, g * m), episodes)
-        carry = init(params, state.obs)
-        obs_seq, act_seq = [], []
-        for i in range(t):
-            carry, logits, _ = pol_step(params, carry, state.obs)
-            a = sample(jax.random.fold_in(key, i), logits)
-            obs_seq.append(state.obs)
-            act_seq.append(a)
-            state = env_step(state, a)
-        obs = jax.tree.map(lambda *x: jnp.stack(x), *obs_seq)
-        return grad(params, obs, jnp.stack(act_seq))
-
-    jax.block_until_ready(one_iteration())
+    jax.block_until_ready(one_iteration(key))
     t0 = time.perf_counter()
-    jax.block_until_ready(one_iteration())
+    jax.block_until_ready(one_iteration(jax.random.fold_in(key, 1)))
     return time.perf_counter() - t0
 
 
@@ -217,14 +199,15 @@ def main(argv=None):
     if args.groups or args.group_size or args.horizon:
         grpo = dataclasses.replace(cfg.grpo, episodes_per_iter=args.groups or
                                    cfg.grpo.episodes_per_iter,
-                                   group_size=args.group_size or cfg.grpo.group_size)
+                                   group_size=args.group_size or cfg.grpo.group_size,
+                                   horizon=args.horizon or cfg.grpo.horizon)
         env = dataclasses.replace(cfg.env, max_steps=args.horizon or cfg.env.max_steps)
         cfg = dataclasses.replace(cfg, grpo=grpo, env=env)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "batch": args.batch, "image": args.image, "objects": args.objects,
            "history": args.history, "d_h": args.d_h,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
-           "horizon": cfg.env.max_steps}
+           "horizon": cfg.grpo.horizon or cfg.env.max_steps}
     b, s, r = args.batch, args.steps, args.repeats
     runners = {
         "render": lambda: {"render_frames_per_s": bench_render(cfg, b, s, r)},

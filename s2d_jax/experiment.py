@@ -134,13 +134,22 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         trainer.evaluate(params, val_small, k_eval)))
 
     # ---- stage: frozen image–text encoder ψ_I, ψ_T
-    clip_like = clip.init_clip(jax.random.PRNGKey(0), env_cfg, config.clip)
+    cam = env_cfg.camera
+    clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
+                               language.default_vocabulary().size, (cam.height, cam.width),
+                               env_cfg.task.max_tokens)
     if ckpts["clip"].latest_step() is not None:
         clip_params, _ = ckpts["clip"].restore(clip_like)
     elif "clip" in stages or "grpo" in stages:
-        clip_params, cm = clip.train_clip(k_clip, env_cfg, config.clip, progress=progress)
-        cm = dict(cm, **{"clip/retrieval_top1": clip.retrieval_accuracy(
-            clip_params, k_clip, env_cfg, 32, "test")})
+        if progress:
+            print(f"clip: training the frozen image-text encoder ({config.clip.steps} steps)")
+        clip_params, cm = clip.train_clip(k_clip, env_cfg, config.clip)
+        n_ret = 16
+        cm.update({"clip/retrieval_top1_test": float(clip.retrieval_accuracy(
+            clip_params, k_clip, env_cfg, n_ret, "test")), "clip/retrieval_chance": 1.0 / n_ret})
+        if progress:
+            print(f"clip: loss {cm['clip/loss']:.3f}, held-out retrieval top-1 "
+                  f"{cm['clip/retrieval_top1_test']:.2f} (chance {1.0 / n_ret:.3f})")
         logger.log("clip", config.clip.steps, cm)
         ckpts["clip"].save(config.clip.steps, clip_params)
     else:
@@ -288,18 +297,19 @@ def make_plots(trainer, config: TrainConfig, params, logger: RunLogger, run_dir:
     frames = np.asarray(tr.obs.rgb[:n0, 0])
     step = n0 - 1
     aux = {k: np.asarray(v[step, 0]) for k, v in tr.aux.items()}
-    key_frames = _key_frame_steps(aux)
+    key_frames = _key_frame_steps(aux, step, config.model.history)
     viz.plot_frame_strip(frames, key_frames, prompt_to_text(aux["prompt"]),
                          panels[0]["instruction"], os.path.join(out, "frames_dta.png"), step)
 
 
-def _key_frame_steps(aux: dict) -> list[int]:
-    """Absolute time indices of the key frames the policy selected at ``step``."""
-    idx, valid = aux["key_idx"], aux["key_valid"]
-    steps = aux.get("key_steps")
-    if steps is not None:
-        return [int(s) for s, v in zip(steps, valid) if v]
-    return [int(i) for i, v in zip(idx, valid) if v]
+def _key_frame_steps(aux: dict, t: int, history: int) -> list[int]:
+    """Absolute frame indices τ of the DTA key frames chosen at step ``t``.
+
+    The history buffer is a ring (slot τ mod H) of frames τ < t, so slot s holds
+    τ = t − 1 − ((t − 1 − s) mod H).
+    """
+    return [t - 1 - ((t - 1 - int(s)) % history)
+            for s, v in zip(aux["key_idx"], aux["key_valid"]) if v]
 
 
 def _greedy_rollout(trainer, agent, episodes, key):

@@ -56,7 +56,7 @@ def _draw_scene(ax, center, half, category, color, valid, mention=None):
             label = f"{COLORS[int(color[s])]} {CATEGORIES[int(category[s])]}"
             weight = "bold" if (mention is not None and mention[s]) else "normal"
             ax.text(cx, cy + hy + 1.5, label, fontsize=5, ha="center", va="bottom",
-                    weight=weight, zorder=3)
+                    weight=weight, zorder=3, clip_on=True)
 
 
 def plot_birdseye(episodes: list[dict], path: str, radius: float = 20.0) -> None:

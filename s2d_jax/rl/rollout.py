@@ -63,11 +63,14 @@ def repeat_episodes(episodes: Episode, m: int) -> Episode:
 
 
 def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
-           step_hook: Callable | None = None, hook_carry0: Any = None) -> Rollout:
+           step_hook: Callable | None = None, hook_carry0: Any = None,
+           python_loop: bool = False) -> Rollout:
     """Drive ``agent`` in the batched ``env`` for ``num_steps`` steps.
 
     ``step_hook(hook_carry, state, act, next_state) -> (hook_carry, extras)``
-    runs after each env step (the composite reward lives there).
+    runs after each env step (the composite reward lives there). With
+    ``python_loop`` the same step runs as one jitted call per time step from a
+    Python loop — the unfused baseline of the benchmark; results are identical.
     """
     step_fn = jax.vmap(env.step)
 
@@ -85,7 +88,16 @@ def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
         return (agent_carry, hook_carry, next_state), tr
 
     keys = jax.random.split(key, num_steps)
-    (_, _, final), trs = jax.lax.scan(body, (agent.init(state0), hook_carry0, state0), keys)
+    carry = (agent.init(state0), hook_carry0, state0)
+    if python_loop:
+        body_jit, trs = jax.jit(body), []
+        for t in range(num_steps):
+            carry, tr = body_jit(carry, keys[t])
+            trs.append(tr)
+        trs = jax.tree.map(lambda *x: jnp.stack(x), *trs)
+    else:
+        carry, trs = jax.lax.scan(body, carry, keys)
+    final = carry[2]
     return Rollout(trs, state0.info["pose"], final, final.info["step"])
 
 

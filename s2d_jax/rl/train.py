@@ -57,6 +57,8 @@ class Trainer(NamedTuple):
     bc_step: Callable
     grpo_init: Callable
     grpo_step: Callable
+    grpo_collect: Callable  # (state, key, python_loop=False) -> Rollout (un-jitted)
+    grpo_update: Callable  # jitted (state, rollout, key) -> (state, metrics)
     evaluate: Callable
     evaluate_agent: Callable
 
@@ -128,8 +130,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def _new_state(params, optimizer, key, ref_params=None, clip_params=None):
         return TrainState(params=params, opt_state=optimizer.init(params), ref_params=ref_params,
-                          clip_params=clip_params, step=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32),
-                          rng=key)
+                          clip_params=clip_params, step=jnp.zeros((), jnp.int32),
+                          skipped=jnp.zeros((), jnp.int32), rng=jnp.copy(key))
 
     # ------------------------------------------------------------------ BC
     def bc_init(params, key):
@@ -151,7 +153,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         )(state.params)
         state, ok = guarded_update(bc_opt, state, loss, grads)
         state = state.replace(step=state.step + 1)
-        m = dict(m, **{"train/grad_norm": optax.global_norm(grads),
+        m = dict(m, **{"train/grad_norm": optax.tree.norm(grads),
                        "train/skipped": state.skipped.astype(jnp.float32)})
         return state, m
 
@@ -182,29 +184,44 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
         return hook
 
-    def grpo_rollout(params, clip_params, key, g):
-        key_ep, key_reset, key_roll = jax.random.split(key, 3)
-        m = g_cfg.group_size
-        episodes = rollout.repeat_episodes(sample_train(key_ep, g), m)
+    def grpo_prepare(params, clip_params, key, g):
+        """Sample G episodes, repeat each M times, reset, initial reward state."""
+        key_ep, key_reset = jax.random.split(key)
+        episodes = rollout.repeat_episodes(sample_train(key_ep, g), g_cfg.group_size)
         state0 = reset_batch(key_reset, episodes)
         txt_emb = jax.vmap(clip.encode_text, in_axes=(None, 0, 0))(
             clip_params, episodes.tokens, episodes.token_mask)
         emb0 = jax.vmap(clip.encode_image, in_axes=(None, 0))(clip_params, state0.obs.rgb)
         rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0))(
             config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
+        return state0, shard(rstate0), txt_emb
+
+    def grpo_rollout(params, clip_params, key, g, python_loop=False):
+        key_prep, key_roll = jax.random.split(key)
+        prepare = jax.jit(grpo_prepare, static_argnums=3) if python_loop else grpo_prepare
+        state0, rstate0, txt_emb = prepare(params, clip_params, key_prep, g)
         hook = reward_hook(clip_params, txt_emb, config.reward)
         agent = rollout.policy_agent(policy, params, "sample")
-        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, shard(rstate0))
+        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0,
+                              python_loop=python_loop)
 
     def to_groups(x, g):
         """[T, G·M, ...] -> [G, M, T, ...]."""
         x = x.reshape((x.shape[0], g, -1) + x.shape[2:])
         return jnp.moveaxis(x, 0, 2)
 
+    def grpo_collect(state: TrainState, key, python_loop: bool = False):
+        """Roll out M trajectories for each of G sampled episodes with π_old = state.params."""
+        return grpo_rollout(state.params, state.clip_params, jax.random.fold_in(key, 0),
+                            g_cfg.episodes_per_iter, python_loop)
+
     def grpo_step(state: TrainState, key):
+        return grpo_update(state, grpo_collect(state, key), key)
+
+    def grpo_update(state: TrainState, roll: rollout.Rollout, key):
+        """Returns, group advantages and E epochs × minibatches of GRPO updates."""
         g, m = g_cfg.episodes_per_iter, g_cfg.group_size
-        key_roll, key_perm = jax.random.split(key)
-        roll = grpo_rollout(state.params, state.clip_params, key_roll, g)
+        key_perm = jax.random.fold_in(key, 1)
         tr = jax.lax.stop_gradient(roll.transitions)
         returns = grpo.discounted_returns(tr.extras["total"], tr.mask, g_cfg.gamma)
         adv = grpo.group_advantages(returns.reshape(g, m), g_cfg.eps_adv)
@@ -230,7 +247,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         def update(state, idx):
             (loss, mets), grads = jax.value_and_grad(mb_loss, has_aux=True)(state.params, idx)
             state, ok = guarded_update(grpo_opt, state, loss, grads)
-            mets = dict(mets, **{"train/loss": loss, "train/grad_norm": optax.global_norm(grads)})
+            mets = dict(mets, **{"train/loss": loss, "train/grad_norm": optax.tree.norm(grads)})
             return state.replace(step=state.step + 1), mets
 
         def epoch(state, key_e):
@@ -275,7 +292,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                          f"by grpo.minibatches={g_cfg.minibatches}")
     return Trainer(env=env, policy=policy, init_params=jax.jit(init_params), bc_init=bc_init,
                    bc_step=jax.jit(bc_step, donate_argnums=0), grpo_init=grpo_init,
-                   grpo_step=jax.jit(grpo_step, donate_argnums=0),
+                   grpo_step=jax.jit(grpo_step, donate_argnums=0), grpo_collect=grpo_collect,
+                   grpo_update=jax.jit(grpo_update),
                    evaluate=jax.jit(evaluate), evaluate_agent=evaluate_agent)
 
 

@@ -1,0 +1,94 @@
+"""The main job: CLI errors, a smoke run with every output, and resume after a stop."""
+
+import json
+import os
+
+import pytest
+
+from experiments import grpo_openfly
+from s2d_jax.configs import apply_overrides, preset
+from s2d_jax.experiment import BASELINES, run
+
+# Tiny overrides of the smoke preset: one eval split, a few steps per stage.
+SMOKE = {"bc.steps": 4, "grpo.iterations": 2, "eval.episodes": 4, "eval.splits": "val_unseen",
+         "checkpoint_every": 2, "log_every": 2, "env.max_steps": 20, "bc.horizon": 16,
+         "grpo.horizon": 8}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--set", "bc.stpes=3"], "unknown config key 'bc.stpes'"),
+    (["--set", "bc.steps=many"], "config key 'bc.steps': expected int"),
+    (["--set", "bc.steps"], "--set expects KEY=VALUE"),
+    (["--stages", "bc,dance"], "unknown stage(s) ['dance']"),
+])
+def test_cli_errors_are_one_clear_line(argv, message, capsys):
+    assert grpo_openfly.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "Traceback" not in err
+
+
+def test_cli_rejects_unknown_preset(capsys):
+    with pytest.raises(SystemExit):
+        grpo_openfly.main(["--preset", "huge"])
+    assert "invalid choice: 'huge'" in capsys.readouterr().err
+
+
+def test_cli_help_lists_presets(capsys):
+    with pytest.raises(SystemExit):
+        grpo_openfly.main(["--help"])
+    out = capsys.readouterr().out
+    for word in ("quick", "full", "--set", "--resume", "--stages"):
+        assert word in out
+
+
+@pytest.fixture(scope="module")
+def config():
+    return apply_overrides(preset("smoke"), SMOKE)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory, config):
+    run_dir = str(tmp_path_factory.mktemp("full"))
+    results = run(config, run_dir, progress=False)
+    return run_dir, results
+
+
+def test_smoke_run_writes_every_output(full_run):
+    run_dir, results = full_run
+    for name in ("config.json", "metrics.jsonl", "results.json", "results.md",
+                 "plots/curves_bc.png", "plots/curves_grpo.png",
+                 "plots/birdseye_val_unseen.png", "plots/frames_dta.png"):
+        assert os.path.getsize(os.path.join(run_dir, name)) > 0, name
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(os.path.join(run_dir, "tb")))
+    for stage in ("clip", "bc", "grpo"):
+        assert os.listdir(os.path.join(run_dir, "ckpt", stage)), stage
+    with open(os.path.join(run_dir, "results.json")) as f:
+        saved = json.load(f)
+    assert saved == results
+    row = saved["val_unseen"]
+    assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row) and row["episodes"] == 4
+    assert 0.0 <= row["sr"] <= 100.0 and row["ne"] >= 0.0
+    assert set(saved["baselines"]) == set(BASELINES)
+    for name in BASELINES:
+        assert {"ne", "sr", "osr", "spl"} <= set(saved["baselines"][name]["val_unseen"])
+    assert saved["baselines"]["stop"]["val_unseen"]["sr"] == 0.0
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        recs = [json.loads(line) for line in f]
+    stages = {r["stage"] for r in recs}
+    assert {"clip", "bc", "grpo"} <= stages
+    grpo = [r for r in recs if r["stage"] == "grpo"]
+    for key in ("reward/progress", "reward/goal", "reward/semantic", "reward/path", "grpo/kl",
+                "train/return", "eval/sr"):
+        assert key in grpo[-1], key
+    with open(os.path.join(run_dir, "config.json")) as f:
+        assert json.load(f)["bc"]["steps"] == 4
+
+
+def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
+    _, results = full_run
+    run_dir = str(tmp_path / "resumed")
+    run(config, run_dir, stages=("clip", "bc"), progress=False)  # stopped after BC
+    with pytest.raises(ValueError, match="already holds checkpoints"):
+        run(config, run_dir, progress=False)
+    resumed = run(config, run_dir, resume=True, progress=False)
+    assert resumed == results

@@ -1,0 +1,157 @@
+"""Trainer: compiled once, learns, skips non-finite updates, checkpoints round-trip."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from s2d_jax.configs import apply_overrides, preset
+from s2d_jax.envs import language, tasks
+from s2d_jax.rl import clip, rollout
+from s2d_jax.rl.checkpoint import Checkpointer
+from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train, summarize
+
+# A small CPU configuration: 16×16 views, d_h 32, BC batch 8 with a 24-step horizon
+# (openfly expert routes take ~10-20 actions), GRPO 2 groups × 2 trajectories.
+CFG = apply_overrides(preset("smoke"), {
+    "bc.steps": 150, "bc.batch": 8, "bc.lr": 3e-3, "bc.horizon": 24,
+    "env.max_steps": 30, "grpo.horizon": 12,
+})
+N_EVAL = 24
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_train(CFG)
+
+
+@pytest.fixture(scope="module")
+def clip_params():
+    vocab = language.default_vocabulary()
+    cam = CFG.env.camera
+    return clip.init_clip(jax.random.PRNGKey(9), CFG.clip, vocab.size, (cam.height, cam.width),
+                          CFG.env.task.max_tokens)
+
+
+@pytest.fixture(scope="module")
+def val_unseen():
+    return tasks.make_split("val_unseen", N_EVAL, CFG.env)
+
+
+@pytest.fixture(scope="module")
+def bc_run(trainer):
+    """BC for CFG.bc.steps steps; returns (initial params, final state, losses)."""
+    params0 = trainer.init_params(jax.random.PRNGKey(0))
+    state = trainer.bc_init(params0, jax.random.PRNGKey(1))
+    losses = []
+    for i in range(CFG.bc.steps):
+        state, m = trainer.bc_step(state, jax.random.fold_in(jax.random.PRNGKey(2), i))
+        if i % 10 == 0 or i == CFG.bc.steps - 1:
+            losses.append(float(m["bc/loss"]))
+    return params0, state, losses
+
+
+def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
+    params0, state, losses = bc_run
+    assert int(trainer.bc_step._cache_size()) == 1, "bc_step recompiled"
+    assert losses[-1] < 0.6 * losses[0], losses
+    key = jax.random.PRNGKey(3)
+    bc = summarize(jax.device_get(trainer.evaluate(state.params, val_unseen, key)))
+    rand = summarize(jax.device_get(jax.jit(lambda e, k: trainer.evaluate_agent(
+        rollout.scripted_agent("random", CFG.env.preset), e, k))(val_unseen, key)))
+    # Random succeeds on < 5% of episodes (it must stop within 20 m by chance); the cloned
+    # policy must reach at least 3x that and at least 4 of the 24 episodes.
+    assert bc["sr"] >= max(3 * rand["sr"], 100 * 4 / N_EVAL), (bc, rand)
+    assert int(trainer.evaluate._cache_size()) == 1
+
+
+def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
+    _, bc_state, _ = bc_run
+    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
+    for i in range(2):
+        state, m = trainer.grpo_step(state, jax.random.PRNGKey(10 + i))
+    assert int(trainer.grpo_step._cache_size()) == 1, "grpo_step recompiled"
+    m = jax.device_get(m)
+    for k in ("reward/progress", "reward/goal", "reward/semantic", "reward/path",
+              "grpo/kl", "grpo/clip_frac", "train/return", "train/loss"):
+        assert np.isfinite(m[k]), k
+    # π_ref stays the BC policy while π_θ moves.
+    ref = jax.tree.leaves(state.ref_params)
+    bc_leaves = jax.tree.leaves(bc_state.params)
+    assert all(np.array_equal(a, b) for a, b in zip(ref, bc_leaves))
+    assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches
+    assert int(state.skipped) == 0
+
+
+def test_nan_update_is_skipped_and_counted():
+    opt = make_optimizer(1e-2, 10, 1.0)
+    params = {"w": jnp.ones(3), "b": jnp.zeros(())}
+    state = TrainState(params=params, opt_state=opt.init(params), ref_params=None,
+                       clip_params=None, step=jnp.zeros((), jnp.int32),
+                       skipped=jnp.zeros((), jnp.int32), rng=jax.random.PRNGKey(0))
+    bad = {"w": jnp.array([1.0, jnp.nan, 0.0]), "b": jnp.ones(())}
+    new, ok = guarded_update(opt, state, jnp.float32(1.0), bad)
+    assert not bool(ok) and int(new.skipped) == 1
+    np.testing.assert_array_equal(new.params["w"], params["w"])
+    new, ok = guarded_update(opt, new, jnp.float32(jnp.inf), {"w": jnp.ones(3), "b": jnp.ones(())})
+    assert not bool(ok) and int(new.skipped) == 2
+    new, ok = guarded_update(opt, new, jnp.float32(1.0), {"w": jnp.ones(3), "b": jnp.ones(())})
+    assert bool(ok) and int(new.skipped) == 2
+    assert not np.allclose(new.params["w"], params["w"])  # a finite update is applied
+
+
+def test_nan_in_bc_step_is_skipped(trainer, bc_run):
+    _, state, _ = bc_run
+    leaves, treedef = jax.tree.flatten(state.params)
+    poisoned = jax.tree.unflatten(treedef, [leaves[0] * jnp.nan] + [jnp.copy(x)
+                                                                  for x in leaves[1:]])
+    bad = state.replace(params=poisoned, opt_state=jax.tree.map(jnp.copy, state.opt_state))
+    before = jax.tree.map(np.asarray, bad.params)
+    skipped = int(bad.skipped)
+    out, m = trainer.bc_step(bad, jax.random.PRNGKey(5))
+    assert int(out.skipped) == skipped + 1 and float(m["train/skipped"]) == skipped + 1
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(out.params)):
+        np.testing.assert_array_equal(a, np.asarray(b))
+
+
+def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
+    _, state, _ = bc_run
+    state = jax.tree.map(jnp.copy, state)
+    ck = Checkpointer(str(tmp_path / "bc"), {"preset": "test"})
+    ck.save(7, state)
+    like = trainer.bc_init(trainer.init_params(jax.random.PRNGKey(1)), jax.random.PRNGKey(1))
+    restored, _ = ck.restore(like)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert ck.latest_step() == 7
+    other = Checkpointer(str(tmp_path / "bc"), {"preset": "other"})
+    with pytest.raises(ValueError, match="written by another configuration: key 'preset'"):
+        other.restore(like)
+    with pytest.raises(ValueError, match="no checkpoint found"):
+        Checkpointer(str(tmp_path / "empty"), {}).restore(like)
+
+
+def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unseen):
+    params0, state, _ = bc_run
+    eps = jax.tree.map(lambda x: x[:4], val_unseen)
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), params0, state.params)
+    from s2d_jax.configs import NoiseParams
+
+    # One compiled sweep over (parameter set, noise level) pairs.
+    noise = NoiseParams(image_sigma=jnp.array([0.0, 0.2]), pose_drift_sigma=jnp.array([0.0, 1.0]),
+                        miss_rate=jnp.array([0.0, 0.5]), label_noise=jnp.array([0.0, 0.5]))
+    sweep = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None, 0)))
+    out = jax.device_get(sweep(stacked, eps, jax.random.PRNGKey(6), noise))
+    assert out["success"].shape == (2, 4) and np.all(np.isfinite(out["ne"]))
+    # Row 0 of the sweep (initial params, zero noise) equals a direct evaluation.
+    direct0 = jax.device_get(trainer.evaluate(params0, eps, jax.random.PRNGKey(6)))
+    np.testing.assert_allclose(out["ne"][0], direct0["ne"], rtol=1e-4, atol=1e-3)
+
+
+def test_minibatch_divisibility_error():
+    bad = dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo, episodes_per_iter=3,
+                                                            minibatches=2))
+    with pytest.raises(ValueError, match="divisible"):
+        make_train(bad)
