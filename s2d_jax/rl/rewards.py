@@ -1,0 +1,192 @@
+"""Composite step reward r_t = r_prog + r_goal + r_sem + r_path (paper §3.4).
+
+All functions are pure, single-example, jittable and vmappable; reward weights and
+thresholds are traced leaves of :class:`~s2d_jax.configs.RewardParams`, the revisit
+window ``w`` is a static int.
+
+Indexing (paper, 1-based): action a_t is taken at step t in state s_t and leads to
+s_{t+1}; r_t compares the reached observation t+1 with the window entries
+j ∈ [t_w, t−1], t_w = max(1, t − w), with age weight exp(−μ (t − j)). The step just
+left (j = t) is not in the window.
+
+Mapping to 0-based arrays: a scan over time index k = 0, 1, ... calls
+:func:`composite_reward` with ``t = k + 1``. The ring buffer of :class:`RewardState`
+has ``W = window + 1`` slots: observation j lives in slot ``(j − 1) % W`` with
+``step_hist = j``, so at step t it holds j ∈ [t − w, t] (observation t included, pushed
+by the previous call) and the window mask keeps only t_w ≤ j ≤ t − 1. After the term
+is computed, observation t+1 is pushed into slot ``t % W``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax.numpy as jnp
+
+from s2d_jax.configs import RewardParams
+
+_COS_EPS = 1e-8
+
+
+def _cos(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Cosine similarity over the last axis (0 for a zero vector)."""
+    num = jnp.sum(a * b, axis=-1)
+    den = jnp.linalg.norm(a, axis=-1) * jnp.linalg.norm(b, axis=-1)
+    return num / jnp.maximum(den, _COS_EPS)
+
+
+def normalized_distance(d, d_start, eps_n):
+    """d̄ = clip(d / D_ξ, 0, 1) with D_ξ = max(d(s_1, g), ε_n)."""
+    d_xi = jnp.maximum(d_start, eps_n)
+    return jnp.clip(d / d_xi, 0.0, 1.0)
+
+
+def progress_reward(d_t, d_next, d_start, lam_p, eps_n):
+    """r_prog = λ_p (d̄_t − d̄_{t+1})."""
+    return lam_p * (normalized_distance(d_t, d_start, eps_n)
+                    - normalized_distance(d_next, d_start, eps_n))
+
+
+def goal_reward(is_stop, d_next, eps_g, lam_g):
+    """r_goal = λ_g if a_t = STOP and d(s_{t+1}, g) ≤ ε_g, else 0."""
+    hit = jnp.logical_and(is_stop, d_next <= eps_g)
+    return jnp.where(hit, lam_g, 0.0)
+
+
+def deviation_update(n_dev, d_t, d_next, eps_d):
+    """n_{t+1}^dev = n_t^dev + 1 if d(s_{t+1}, g) > d(s_t, g) + ε_d, else 0."""
+    return jnp.where(d_next > d_t + eps_d, n_dev + 1, 0).astype(jnp.int32)
+
+
+def deviation_penalty(n_dev_next, d_next_bar, w, lam_c):
+    """−λ_c n̄_{t+1}^dev d̄_{t+1}, n̄ = min(n_{t+1}^dev, w) / w."""
+    n_bar = jnp.minimum(n_dev_next, w) / w
+    return -lam_c * n_bar * d_next_bar
+
+
+def revisit_indicator(pos_next, pos_hist, emb_next, emb_hist, delta_r, delta_h, rho_v):
+    """I_rev(t+1, j) for every buffer entry j -> [W] bool.
+
+    pos_next [3] = (x̂, ŷ, ẑ) of the estimated pose; pos_hist [W, 3]; emb_next [E] and
+    emb_hist [W, E] frozen image descriptors ψ_I. The three tests: 3-D distance ≤ δ_r,
+    altitude difference ≤ δ_h, s_vis = (1 + cos) / 2 ≥ ρ_v.
+    """
+    near = jnp.linalg.norm(pos_hist - pos_next[None, :], axis=-1) <= delta_r
+    level = jnp.abs(pos_hist[:, 2] - pos_next[2]) <= delta_h
+    s_vis = 0.5 * (1.0 + _cos(emb_next[None, :], emb_hist))
+    return near & level & (s_vis >= rho_v)
+
+
+def revisit_penalty(pos_next, pos_hist, emb_next, emb_hist, age, hist_mask,
+                    delta_r, delta_h, rho_v, mu, lam_r):
+    """−λ_r Σ_j exp(−μ (t − j)) I_rev(t+1, j) over the valid window entries.
+
+    pos_next [3], pos_hist [W, 3], emb_next [E], emb_hist [W, E], age [W] = t − j,
+    hist_mask [W] bool (entries inside the window). Returns a scalar.
+    """
+    w_ = pos_hist.shape[0]
+    chex.assert_shape(pos_next, (3,))
+    chex.assert_shape(pos_hist, (w_, 3))
+    chex.assert_shape([age, hist_mask], (w_,))
+    chex.assert_shape(emb_hist, (w_, emb_next.shape[-1]))
+    rev = revisit_indicator(pos_next, pos_hist, emb_next, emb_hist, delta_r, delta_h, rho_v)
+    weight = jnp.exp(-mu * age.astype(jnp.float32))
+    return -lam_r * jnp.sum(jnp.where(rev & hist_mask, weight, 0.0))
+
+
+def semantic_reward(img_emb, txt_emb, lam_s):
+    """r_sem = λ_s cos(ψ_I(I_{t+1}), ψ_T(L)); img_emb, txt_emb [E]."""
+    return lam_s * _cos(img_emb, txt_emb)
+
+
+# ----------------------------------------------------------------------------- composite
+
+
+class RewardState(NamedTuple):
+    """Rollout-side reward bookkeeping (W = window + 1 ring-buffer slots).
+
+    n_dev [] int32 the counter n_t^dev; pos_hist [W, 3] estimated positions q̂_j;
+    emb_hist [W, E] descriptors ψ_I(I_j); step_hist [W] int32 the 1-based step j of
+    each slot; hist_mask [W] bool slot filled.
+    """
+
+    n_dev: jnp.ndarray
+    pos_hist: jnp.ndarray
+    emb_hist: jnp.ndarray
+    step_hist: jnp.ndarray
+    hist_mask: jnp.ndarray
+
+
+def _check_window(window) -> int:
+    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+        raise ValueError(f"reward window w must be a positive int, got {window!r}")
+    return window
+
+
+def init_reward_state(window: int, embed_dim: int, pos0, emb0) -> RewardState:
+    """State before the first action: slot 0 holds observation j = 1 (pos0 [3], emb0 [E])."""
+    slots = _check_window(window) + 1
+    if not isinstance(embed_dim, int) or embed_dim < 1:
+        raise ValueError(f"embed_dim must be a positive int, got {embed_dim!r}")
+    chex.assert_shape(pos0, (3,))
+    chex.assert_shape(emb0, (embed_dim,))
+    pos_hist = jnp.zeros((slots, 3), jnp.float32).at[0].set(pos0)
+    emb_hist = jnp.zeros((slots, embed_dim), jnp.float32).at[0].set(emb0)
+    step_hist = jnp.zeros((slots,), jnp.int32).at[0].set(1)
+    hist_mask = jnp.zeros((slots,), bool).at[0].set(True)
+    return RewardState(jnp.zeros((), jnp.int32), pos_hist, emb_hist, step_hist, hist_mask)
+
+
+def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_next_est,
+                     emb_next, txt_emb, params: RewardParams, window: int):
+    """One step of the composite reward (paper Eq. r_t) and the state update.
+
+    t [] int: 1-based step of the action just taken; is_stop [] bool; d_t, d_next,
+    d_start [] distances d(s_t, g), d(s_{t+1}, g), d(s_1, g) (privileged, simulator
+    side); pos_next_est [3] estimated position q̂_{t+1}; emb_next [E] ψ_I(I_{t+1});
+    txt_emb [E] ψ_T(L). Returns (rstate_next, terms) with scalar terms "progress",
+    "goal", "semantic", "path" (= "revisit" + "deviation") and "total".
+    """
+    w = _check_window(window)
+    slots = w + 1
+    chex.assert_shape(rstate.pos_hist, (slots, 3))
+    p = params
+    t = jnp.asarray(t, jnp.int32)
+
+    r_prog = progress_reward(d_t, d_next, d_start, p.lam_p, p.eps_n)
+    r_goal = goal_reward(is_stop, d_next, p.eps_g, p.lam_g)
+    r_sem = semantic_reward(emb_next, txt_emb, p.lam_s)
+
+    # Revisit window j ∈ [max(1, t − w), t − 1], age t − j ∈ [1, w].
+    t_w = jnp.maximum(1, t - w)
+    j = rstate.step_hist
+    in_win = rstate.hist_mask & (j >= t_w) & (j <= t - 1)
+    r_rev = revisit_penalty(pos_next_est, rstate.pos_hist, emb_next, rstate.emb_hist,
+                            t - j, in_win, p.delta_r, p.delta_h, p.rho_v, p.mu, p.lam_r)
+
+    n_next = deviation_update(rstate.n_dev, d_t, d_next, p.eps_d)
+    r_dev = deviation_penalty(n_next, normalized_distance(d_next, d_start, p.eps_n), w, p.lam_c)
+
+    # Push observation t+1 into slot t % W (overwrites j = t + 1 − W = t − w, which
+    # leaves the window at step t + 1).
+    slot = jnp.mod(t, slots)
+    rstate_next = RewardState(
+        n_dev=n_next,
+        pos_hist=rstate.pos_hist.at[slot].set(pos_next_est),
+        emb_hist=rstate.emb_hist.at[slot].set(emb_next),
+        step_hist=rstate.step_hist.at[slot].set(t + 1),
+        hist_mask=rstate.hist_mask.at[slot].set(True),
+    )
+    r_path = r_rev + r_dev
+    terms = {
+        "progress": r_prog,
+        "goal": r_goal,
+        "semantic": r_sem,
+        "path": r_path,
+        "revisit": r_rev,
+        "deviation": r_dev,
+        "total": r_prog + r_goal + r_sem + r_path,
+    }
+    terms = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
+    return rstate_next, terms
