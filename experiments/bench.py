@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.configs import CameraConfig, ModelConfig, SceneConfig, preset
+from s2d_jax.configs import CameraConfig, SceneConfig, preset
 from s2d_jax.envs import actions, camera, scene, tasks
 from s2d_jax.envs.nav_env import NavEnv
 

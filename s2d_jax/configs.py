@@ -195,8 +195,8 @@ class ClipConfig:
     d_embed: int = 64
     steps: int = 300
     batch: int = 128
-    lr: float = 3e-3
-    temperature: float = 0.07
+    lr: float = 5e-3  # peak of a 10 % warm-up + cosine decay to lr / 10
+    temperature: float = 0.25  # fixed InfoNCE temperature (0.07 learns far slower here)
     image_width: int = 16  # channels of the first conv layer of ψ_I
     text_width: int = 64  # token width of ψ_T
     min_pixels: int = 4  # an object is "visible" in a training view from this many pixels
@@ -209,6 +209,7 @@ class BCConfig:
     lr: float = 1e-3
     dagger_beta: float = 0.0  # prob. of executing the policy's action instead of the expert's
     horizon: int = 0  # rollout length for BC (0: env.max_steps); expert episodes end earlier
+    schedule_steps: int = 0  # length of the learning-rate schedule (0: steps)
 
 
 @dataclass(frozen=True)
@@ -298,17 +299,18 @@ _PRESETS: dict[str, TrainConfig] = {
                         minibatches=4),
         eval=EvalConfig(episodes=512),
     ),
-    # Tiny end-to-end configuration for the smoke tests (seconds on CPU).
+    # Tiny end-to-end configuration for the tests (compiles in about a minute on CPU).
+    # The LR schedule length is fixed so that runs with more BC steps reuse the program.
     "smoke": TrainConfig(
-        env=EnvConfig(camera=CameraConfig(width=16, height=16), max_steps=40),
+        env=EnvConfig(camera=CameraConfig(width=16, height=16), max_steps=30),
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
-        bc=BCConfig(steps=10, batch=4),
+        bc=BCConfig(steps=4, batch=8, lr=3e-3, horizon=24, schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=2, group_size=2, epochs=1,
-                        minibatches=1),
-        eval=EvalConfig(episodes=4),
-        log_every=1,
-        checkpoint_every=5,
+                        minibatches=1, horizon=12),
+        eval=EvalConfig(episodes=8),
+        log_every=2,
+        checkpoint_every=2,
     ),
 }
 

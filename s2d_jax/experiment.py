@@ -30,7 +30,7 @@ from s2d_jax.rl.checkpoint import Checkpointer
 from s2d_jax.rl.train import make_train, summarize
 
 STAGES = ("clip", "bc", "grpo", "eval")
-BASELINES = ("random", "stop", "forward", "expert", "bc")
+BASELINES = rollout.BASELINE_NAMES + ("bc",)
 
 
 class RunLogger:
@@ -131,7 +131,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
     val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
     quick_eval = lambda params: summarize(jax.device_get(
-        trainer.evaluate(params, val_small, k_eval)))
+        trainer.evaluate_rollout(params, val_small, k_eval)[0]))
 
     # ---- stage: frozen image–text encoder ψ_I, ψ_T
     cam = env_cfg.camera
@@ -180,12 +180,12 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
 
     results = {}
     if "eval" in stages:
-        results = evaluate_all(trainer, config, params, bc_params, k_eval, progress)
+        results, rollouts = evaluate_all(trainer, config, params, bc_params, k_eval, progress)
         with open(os.path.join(run_dir, "results.json"), "w") as f:
             json.dump(results, f, indent=2)
         with open(os.path.join(run_dir, "results.md"), "w") as f:
             f.write(results_markdown(results, config))
-        make_plots(trainer, config, params, logger, run_dir, k_eval)
+        make_plots(config, logger, run_dir, *_plot_source(rollouts))
     logger.close()
     for c in ckpts.values():
         c.close()
@@ -220,27 +220,19 @@ def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
 
 def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True) -> dict:
     """Policy rows per split plus baseline rows, as DESIGN.md §7 lays out."""
-    env_cfg = config.env
-    preset = env_cfg.preset
     results: dict = {"baselines": {b: {} for b in BASELINES}}
-    agents = {
-        "random": rollout.scripted_agent("random", preset),
-        "stop": rollout.scripted_agent("stop", preset),
-        "forward": rollout.scripted_agent("forward", preset),
-        "expert": rollout.expert_agent(preset),
-    }
-    run_agent = {name: jax.jit(lambda eps, k, a=a: trainer.evaluate_agent(a, eps, k))
-                 for name, a in agents.items()}
-    splits = list(config.eval.splits)
-    for split in tqdm(splits, desc="eval", disable=not progress):
-        episodes = tasks.make_split(split, config.eval.episodes, env_cfg)
-        k = jax.random.fold_in(key, hash(split) % 1000)
-        results[split] = summarize(jax.device_get(trainer.evaluate(params, episodes, k)))
+    rollouts = {}
+    for split in tqdm(list(config.eval.splits), desc="eval", disable=not progress):
+        episodes = tasks.make_split(split, config.eval.episodes, config.env)
+        k = jax.random.fold_in(key, tasks.SPLITS.index(split))
+        per, roll = trainer.evaluate_rollout(params, episodes, k)
+        rollouts[split] = (episodes, per, roll)
+        results[split] = summarize(jax.device_get(per))
         results["baselines"]["bc"][split] = summarize(
-            jax.device_get(trainer.evaluate(bc_params, episodes, k)))
-        for name, fn in run_agent.items():
-            results["baselines"][name][split] = summarize(jax.device_get(fn(episodes, k)))
-    return results
+            jax.device_get(trainer.evaluate_rollout(bc_params, episodes, k)[0]))
+        for name, per_b in jax.device_get(trainer.evaluate_baselines(episodes, k)).items():
+            results["baselines"][name][split] = summarize(per_b)
+    return results, rollouts
 
 
 def results_markdown(results: dict, config: TrainConfig) -> str:
@@ -260,26 +252,30 @@ def results_markdown(results: dict, config: TrainConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def make_plots(trainer, config: TrainConfig, params, logger: RunLogger, run_dir: str, key):
-    """Learning curves, bird's-eye views of val_unseen episodes, a DTA frame strip."""
+def _plot_source(rollouts: dict, n: int = 6):
+    """The first ``n`` evaluated episodes of val_unseen (else the first split), on the host."""
+    split = "val_unseen" if "val_unseen" in rollouts else next(iter(rollouts))
+    episodes, per, roll = rollouts[split]
+    take = lambda tree: jax.device_get(jax.tree.map(lambda x: x[:n], tree))
+    take_t = lambda tree: jax.device_get(jax.tree.map(lambda x: x[:, :n], tree))
+    roll = roll._replace(transitions=take_t(roll.transitions), start_pose=take(roll.start_pose),
+                         final_state=None, num_steps=take(roll.num_steps))
+    return split, take(episodes), take(per), roll
+
+
+def make_plots(config: TrainConfig, logger: RunLogger, run_dir: str, split, eps, per, roll):
+    """Learning curves, bird's-eye views of evaluated episodes, a DTA frame strip."""
     out = os.path.join(run_dir, "plots")
     os.makedirs(out, exist_ok=True)
     for stage in ("bc", "grpo"):
         hist = logger.history.get(stage, {})
         viz.plot_curves(hist, os.path.join(out, f"curves_{stage}.png"), f"{stage} learning curves")
-    env_cfg = config.env
     vocab = language.default_vocabulary()
-    episodes = tasks.make_split("val_unseen", 6, env_cfg)
-    agent = rollout.policy_agent(trainer.policy, params, "greedy")
-    roll = jax.jit(lambda eps, k: _greedy_rollout(trainer, agent, eps, k))(episodes, key)
-    roll = jax.device_get(roll)
-    per = jax.device_get(trainer.evaluate(params, episodes, key))
     paths = np.asarray(rollout.positions(roll))
-    eps = jax.device_get(episodes)
     panels = []
     for b in range(paths.shape[0]):
         n = int(roll.num_steps[b])
-        sc = jax.tree.map(lambda x: np.asarray(x[b]), eps.scene)
+        sc = jax.tree.map(lambda x, b=b: np.asarray(x[b]), eps.scene)
         panels.append({
             "scene": {"center": sc.center, "half": sc.half, "category": sc.category,
                       "color": sc.color, "valid": sc.valid},
@@ -289,8 +285,8 @@ def make_plots(trainer, config: TrainConfig, params, logger: RunLogger, run_dir:
             "instruction": vocab.decode(np.asarray(eps.tokens[b]), np.asarray(eps.token_mask[b])),
             "success": bool(per["success"][b]), "ne": float(per["ne"][b]),
         })
-    viz.plot_birdseye(panels, os.path.join(out, "birdseye_val_unseen.png"),
-                      env_cfg.success_radius)
+    viz.plot_birdseye(panels, os.path.join(out, f"birdseye_{split}.png"),
+                      config.env.success_radius)
     # Egocentric strip of episode 0 with the key frames chosen at its last live step.
     n0 = max(1, min(int(roll.num_steps[0]), 16))
     tr = roll.transitions
@@ -310,13 +306,6 @@ def _key_frame_steps(aux: dict, t: int, history: int) -> list[int]:
     """
     return [t - 1 - ((t - 1 - int(s)) % history)
             for s, v in zip(aux["key_idx"], aux["key_valid"]) if v]
-
-
-def _greedy_rollout(trainer, agent, episodes, key):
-    key_reset, key_roll = jax.random.split(key)
-    n = episodes.start_pose.shape[0]
-    state0 = jax.vmap(trainer.env.reset)(jax.random.split(key_reset, n), episodes)
-    return rollout.unroll(trainer.env, agent, state0, key_roll, trainer.env.config.max_steps)
 
 
 __all__ = ["run", "evaluate_all", "results_markdown", "make_plots", "STAGES", "BASELINES"]

@@ -2,8 +2,7 @@
 
 import pytest
 
-from s2d_jax.configs import (EnvConfig, apply_overrides, preset, to_dict,
-                             validate_env_config)
+from s2d_jax.configs import EnvConfig, apply_overrides, preset, to_dict, validate_env_config
 from s2d_jax.envs import make_config
 
 

@@ -9,10 +9,8 @@ from experiments import grpo_openfly
 from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.experiment import BASELINES, run
 
-# Tiny overrides of the smoke preset: one eval split, a few steps per stage.
-SMOKE = {"bc.steps": 4, "grpo.iterations": 2, "eval.episodes": 4, "eval.splits": "val_unseen",
-         "checkpoint_every": 2, "log_every": 2, "env.max_steps": 20, "bc.horizon": 16,
-         "grpo.horizon": 8}
+# The smoke preset as it is (the trainer tests compile the same programs), one eval split.
+SMOKE = {"eval.splits": "val_unseen"}
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -66,7 +64,7 @@ def test_smoke_run_writes_every_output(full_run):
         saved = json.load(f)
     assert saved == results
     row = saved["val_unseen"]
-    assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row) and row["episodes"] == 4
+    assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row) and row["episodes"] == 8
     assert 0.0 <= row["sr"] <= 100.0 and row["ne"] >= 0.0
     assert set(saved["baselines"]) == set(BASELINES)
     for name in BASELINES:

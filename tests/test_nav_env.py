@@ -58,7 +58,7 @@ def test_reset_and_step_shapes_no_nan(env, fns, episodes):
     # The episode frame starts at the origin with zero drift.
     np.testing.assert_allclose(state.obs.pose_est, 0.0, atol=1e-5)
     rng = np.random.default_rng(0)
-    for i in range(4):
+    for _ in range(4):
         a = jnp.asarray(rng.integers(1, env.action_size, B), jnp.int32)
         state = step(state, a)
         for leaf in jax.tree.leaves(state.obs):

@@ -9,17 +9,15 @@ import pytest
 
 from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.envs import language, tasks
-from s2d_jax.rl import clip, rollout
+from s2d_jax.rl import clip
 from s2d_jax.rl.checkpoint import Checkpointer
 from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train, summarize
 
-# A small CPU configuration: 16×16 views, d_h 32, BC batch 8 with a 24-step horizon
-# (openfly expert routes take ~10-20 actions), GRPO 2 groups × 2 trajectories.
-CFG = apply_overrides(preset("smoke"), {
-    "bc.steps": 150, "bc.batch": 8, "bc.lr": 3e-3, "bc.horizon": 24,
-    "env.max_steps": 30, "grpo.horizon": 12,
-})
-N_EVAL = 24
+# The smoke preset (16×16 views, d_h 32, BC batch 8 over a 24-step horizon, GRPO 2 groups × 2
+# trajectories) with more BC steps; the step count is not part of the compiled program, so
+# the main-job tests reuse these executables through the compilation cache.
+CFG = apply_overrides(preset("smoke"), {"bc.steps": 300})
+N_EVAL = 48  # evaluated in chunks of eval.episodes (the compiled batch size)
 
 
 @pytest.fixture(scope="module")
@@ -58,13 +56,18 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     assert int(trainer.bc_step._cache_size()) == 1, "bc_step recompiled"
     assert losses[-1] < 0.6 * losses[0], losses
     key = jax.random.PRNGKey(3)
-    bc = summarize(jax.device_get(trainer.evaluate(state.params, val_unseen, key)))
-    rand = summarize(jax.device_get(jax.jit(lambda e, k: trainer.evaluate_agent(
-        rollout.scripted_agent("random", CFG.env.preset), e, k))(val_unseen, key)))
-    # Random succeeds on < 5% of episodes (it must stop within 20 m by chance); the cloned
-    # policy must reach at least 3x that and at least 4 of the 24 episodes.
-    assert bc["sr"] >= max(3 * rand["sr"], 100 * 4 / N_EVAL), (bc, rand)
-    assert int(trainer.evaluate._cache_size()) == 1
+    n = CFG.eval.episodes
+    chunks = [jax.tree.map(lambda x, i=i: x[i:i + n], val_unseen) for i in range(0, N_EVAL, n)]
+    cat = lambda outs: {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    bc = summarize(cat([jax.device_get(trainer.evaluate_rollout(state.params, c, key)[0])
+                        for c in chunks]))
+    rand = summarize(cat([jax.device_get(trainer.evaluate_baselines(c, key))["random"]
+                          for c in chunks]))
+    # Random succeeds on about 1% of openfly episodes (it must stop within 20 m by chance):
+    # P(>= 5 of 48) at p = 0.01 is about 1e-4. The cloned policy must reach 5 of 48 and at
+    # least 3x the random policy on the same episodes.
+    assert bc["sr"] >= max(3 * rand["sr"], 100 * 5 / N_EVAL), (bc, rand)
+    assert int(trainer.evaluate_rollout._cache_size()) == 1
 
 
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
@@ -107,7 +110,8 @@ def test_nan_in_bc_step_is_skipped(trainer, bc_run):
     leaves, treedef = jax.tree.flatten(state.params)
     poisoned = jax.tree.unflatten(treedef, [leaves[0] * jnp.nan] + [jnp.copy(x)
                                                                   for x in leaves[1:]])
-    bad = state.replace(params=poisoned, opt_state=jax.tree.map(jnp.copy, state.opt_state))
+    # bc_step donates its input: poison a full copy so the fixture's buffers stay alive.
+    bad = jax.tree.map(jnp.copy, state).replace(params=poisoned)
     before = jax.tree.map(np.asarray, bad.params)
     skipped = int(bad.skipped)
     out, m = trainer.bc_step(bad, jax.random.PRNGKey(5))
@@ -135,7 +139,7 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
 
 def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unseen):
     params0, state, _ = bc_run
-    eps = jax.tree.map(lambda x: x[:4], val_unseen)
+    eps = jax.tree.map(lambda x: x[:CFG.eval.episodes], val_unseen)
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), params0, state.params)
     from s2d_jax.configs import NoiseParams
 
@@ -144,9 +148,9 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
                         miss_rate=jnp.array([0.0, 0.5]), label_noise=jnp.array([0.0, 0.5]))
     sweep = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None, 0)))
     out = jax.device_get(sweep(stacked, eps, jax.random.PRNGKey(6), noise))
-    assert out["success"].shape == (2, 4) and np.all(np.isfinite(out["ne"]))
+    assert out["success"].shape == (2, CFG.eval.episodes) and np.all(np.isfinite(out["ne"]))
     # Row 0 of the sweep (initial params, zero noise) equals a direct evaluation.
-    direct0 = jax.device_get(trainer.evaluate(params0, eps, jax.random.PRNGKey(6)))
+    direct0 = jax.device_get(trainer.evaluate_rollout(params0, eps, jax.random.PRNGKey(6))[0])
     np.testing.assert_allclose(out["ne"][0], direct0["ne"], rtol=1e-4, atol=1e-3)
 
 

@@ -112,29 +112,43 @@ def positions(rollout: Rollout) -> jnp.ndarray:
 
 
 def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None = None,
-                 beta: float = 0.0) -> Agent:
+                 beta: float = 0.0, ref_params=None) -> Agent:
     """The S2D policy as an agent.
 
     mode ``"sample"`` draws from π, ``"greedy"`` takes argmax (evaluation).
     With ``expert_preset`` the expert runs beside the policy to label every
     state; with probability ``beta`` the policy's action is executed instead of
     the expert's (DAgger mixing; ``beta = 0`` is pure teacher forcing).
+    With ``ref_params`` a second carry follows the same observations under
+    those parameters and ``aux["ref_logits"]`` records their logits: exactly
+    what replaying the trajectory through π_ref would give, at the cost of one
+    batched policy step (both parameter sets run as one ``vmap``).
     """
     if mode not in ("sample", "greedy"):
         raise ValueError(f"policy_agent mode must be 'sample' or 'greedy', got {mode!r}")
     step = jax.vmap(policy.step, in_axes=(None, 0, 0))
     init_carry = jax.vmap(policy.initial_carry, in_axes=(None, 0))
+    with_ref = ref_params is not None
+    if with_ref:  # leading axis 2: (π_θ, π_ref)
+        both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, ref_params)
+        step = jax.vmap(step, in_axes=(0, 0, None))
+        init_carry = jax.vmap(init_carry, in_axes=(0, None))
+    run_params = both if with_ref else params
 
     def init(state):
-        pc = init_carry(params, state.obs)
+        pc = init_carry(run_params, state.obs)
         ec = (jax.vmap(tasks.expert_init)(state.info["episode"])
               if expert_preset is not None else None)
         return pc, ec
 
     def act(carry, state, key):
         pc, ec = carry
-        pc, logits, aux = step(params, pc, state.obs)
+        pc, logits, aux = step(run_params, pc, state.obs)
         logits = logits.astype(jnp.float32)
+        if with_ref:
+            aux = jax.tree.map(lambda x: x[0], aux)
+            aux["ref_logits"] = logits[1]
+            logits = logits[0]
         if mode == "greedy":
             action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         else:
@@ -170,21 +184,27 @@ def expert_agent(preset: str) -> Agent:
     return Agent(init, act)
 
 
-def scripted_agent(name: str, preset: str) -> Agent:
-    """Baselines: ``random`` (uniform over all actions), ``stop`` (stop at the
-    start) and ``forward`` (always the preset's shortest forward move)."""
+BASELINE_NAMES = ("random", "stop", "forward", "expert")
+
+
+def baseline_agent(kinds: jnp.ndarray, preset: str) -> Agent:
+    """Non-learned baselines, one per env by ``kinds [B]`` (indices of ``BASELINE_NAMES``):
+    ``random`` (uniform over all actions, stop included), ``stop`` (stop at the start),
+    ``forward`` (always the preset's shortest forward move) and the route ``expert``.
+    Mixing them in one batch evaluates all four with one compiled rollout."""
     n = actions.num_actions(preset)
-    if name not in ("random", "stop", "forward"):
-        raise ValueError(f"unknown scripted baseline {name!r}; expected random, stop, forward")
+    scripted = [tasks.baseline_action_fn(name, preset) for name in BASELINE_NAMES[:3]]
+
+    def init(state):
+        return jax.vmap(tasks.expert_init)(state.info["episode"])
 
     def act(carry, state, key):
         b = state.done.shape[0]
-        if name == "random":
-            action = jax.random.randint(key, (b,), 0, n, dtype=jnp.int32)
-        elif name == "stop":
-            action = jnp.zeros((b,), jnp.int32)
-        else:
-            action = jnp.ones((b,), jnp.int32)
+        carry, expert = _expert_actions(carry, state, preset)
+        keys = jax.random.split(key, b)
+        choices = jnp.stack([jax.vmap(fn)(keys, state.info["step"]).astype(jnp.int32)
+                             for fn in scripted] + [expert])
+        action = jnp.take_along_axis(choices, kinds[None, :], axis=0)[0]
         return carry, Act(action, jnp.zeros((b, n)), action)
 
-    return Agent(lambda state: (), act)
+    return Agent(init, act)

@@ -60,6 +60,8 @@ class Trainer(NamedTuple):
     grpo_collect: Callable  # (state, key, python_loop=False) -> Rollout (un-jitted)
     grpo_update: Callable  # jitted (state, rollout, key) -> (state, metrics)
     evaluate: Callable
+    evaluate_rollout: Callable
+    evaluate_baselines: Callable
     evaluate_agent: Callable
 
 
@@ -67,7 +69,7 @@ def make_optimizer(lr: float, total_steps: int, max_grad_norm: float):
     """Adam with global-norm clipping and a warm-up + cosine schedule."""
     total = max(int(total_steps), 1)
     warmup = max(1, min(20, total // 10))
-    schedule = optax.warmup_cosine_decay_schedule(0.0, lr, warmup, max(total, warmup + 1),
+    schedule = optax.warmup_cosine_decay_schedule(0.1 * lr, lr, warmup, max(total, warmup + 1),
                                                   end_value=0.1 * lr)
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(schedule))
 
@@ -99,7 +101,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     g_cfg, b_cfg = config.grpo, config.bc
     bc_horizon = b_cfg.horizon or horizon
     grpo_horizon = g_cfg.horizon or horizon
-    bc_opt = make_optimizer(b_cfg.lr, b_cfg.steps, 1.0)
+    bc_opt = make_optimizer(b_cfg.lr, b_cfg.schedule_steps or b_cfg.steps, 1.0)
     grpo_opt = make_optimizer(g_cfg.lr, g_cfg.iterations * g_cfg.epochs * g_cfg.minibatches,
                               g_cfg.max_grad_norm)
     v_reset = jax.vmap(env.reset)
@@ -196,12 +198,12 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
             config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
         return state0, shard(rstate0), txt_emb
 
-    def grpo_rollout(params, clip_params, key, g, python_loop=False):
+    def grpo_rollout(params, ref_params, clip_params, key, g, python_loop=False):
         key_prep, key_roll = jax.random.split(key)
         prepare = jax.jit(grpo_prepare, static_argnums=3) if python_loop else grpo_prepare
         state0, rstate0, txt_emb = prepare(params, clip_params, key_prep, g)
         hook = reward_hook(clip_params, txt_emb, config.reward)
-        agent = rollout.policy_agent(policy, params, "sample")
+        agent = rollout.policy_agent(policy, params, "sample", ref_params=ref_params)
         return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0,
                               python_loop=python_loop)
 
@@ -212,7 +214,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def grpo_collect(state: TrainState, key, python_loop: bool = False):
         """Roll out M trajectories for each of G sampled episodes with π_old = state.params."""
-        return grpo_rollout(state.params, state.clip_params, jax.random.fold_in(key, 0),
+        return grpo_rollout(state.params, state.ref_params, state.clip_params,
+                            jax.random.fold_in(key, 0),
                             g_cfg.episodes_per_iter, python_loop)
 
     def grpo_step(state: TrainState, key):
@@ -227,7 +230,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         adv = grpo.group_advantages(returns.reshape(g, m), g_cfg.eps_adv)
         logp_all = jax.nn.log_softmax(tr.logits, axis=-1)
         logp_old = jnp.take_along_axis(logp_all, tr.action[..., None], axis=-1)[..., 0]
-        ref_logits = jax.lax.stop_gradient(bc.replay_logits(policy, state.ref_params, tr.obs))
+        ref_logits = tr.aux["ref_logits"]  # π_ref along the same observations
 
         n_mb = g_cfg.minibatches
         mb_g = g // n_mb
@@ -269,8 +272,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         return state, out
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):
-        """Per-episode benchmark metrics ``{name: [B]}`` of ``agent`` on ``episodes``."""
+    def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None):
+        """(per-episode benchmark metrics ``{name: [B]}``, the rollout) of ``agent``."""
         key_reset, key_roll = jax.random.split(key)
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
@@ -280,12 +283,29 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
             path, roll.num_steps, episodes.goal, episodes.reference, episodes.reference_len)
         per = dict(per, steps=roll.num_steps.astype(jnp.float32),
                    collisions=roll.final_state.info["collisions"].astype(jnp.float32))
-        return per
+        return per, roll
+
+    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):
+        """Per-episode benchmark metrics ``{name: [B]}`` of ``agent`` on ``episodes``."""
+        return rollout_agent(agent, episodes, key, noise)[0]
+
+    def evaluate_baselines(episodes, key, noise: NoiseParams | None = None):
+        """Per-episode metrics of every baseline in ``rollout.BASELINE_NAMES`` (one rollout)."""
+        nb, n = len(rollout.BASELINE_NAMES), episodes.start_pose.shape[0]
+        tiled = jax.tree.map(lambda x: jnp.concatenate([x] * nb), episodes)
+        kinds = jnp.repeat(jnp.arange(nb, dtype=jnp.int32), n)
+        per = evaluate_agent(rollout.baseline_agent(kinds, env_cfg.preset), tiled, key, noise)
+        return {name: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], per)
+                for i, name in enumerate(rollout.BASELINE_NAMES)}
 
     def evaluate(params, episodes, key, noise: NoiseParams | None = None):
         """Greedy S2D policy; vmap over ``params``, ``key`` or ``noise`` for sweeps."""
         return evaluate_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
                               noise)
+
+    def evaluate_rollout(params, episodes, key):
+        """``evaluate`` plus the greedy rollout itself (paths, frames, policy internals)."""
+        return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key)
 
     if g_cfg.episodes_per_iter % g_cfg.minibatches:
         raise ValueError(f"grpo.episodes_per_iter={g_cfg.episodes_per_iter} must be divisible "
@@ -294,7 +314,9 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                    bc_step=jax.jit(bc_step, donate_argnums=0), grpo_init=grpo_init,
                    grpo_step=jax.jit(grpo_step, donate_argnums=0), grpo_collect=grpo_collect,
                    grpo_update=jax.jit(grpo_update),
-                   evaluate=jax.jit(evaluate), evaluate_agent=evaluate_agent)
+                   evaluate=jax.jit(evaluate), evaluate_rollout=jax.jit(evaluate_rollout),
+                   evaluate_baselines=jax.jit(evaluate_baselines),
+                   evaluate_agent=evaluate_agent)
 
 
 def summarize(per_episode: dict) -> dict:
