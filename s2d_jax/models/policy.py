@@ -1,0 +1,210 @@
+"""The full S2D policy: ``step(params, carry, obs) -> (carry, logits, aux)``.
+
+One step (paper §3.3-3.4): f_base = CNN(I_t); φ of every proposal and grounding box from
+D_t; f̂ (grounding); graph update from q̂_t; h_t = LN(f̂ + MHA(f̂, U_t)); node embeddings
+written from h_t; DTA over the buffer B_t of frames τ < t (h̃_t, key frames, prompt,
+m_t); LOC (stagnation, frontier v*, e_loc); logits = head(Fuse_dec(h̃, m, e_loc, H_tok));
+finally frame t (h_t, q̂_t, its grounding tuples with φ) is pushed into the buffer.
+
+Node embeddings: a visited node gets W_node h_t (rewritten on every visit); a frontier
+opened at step t gets W_node h_t + b_j, a learned bias of its primitive j (forward,
+left, right). Nodes opened this step enter the GCN with a zero embedding (their geometry
+and flags are still seen) and receive their embedding right after h_t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from s2d_jax.configs import EnvConfig, ModelConfig, validate_env_config
+from s2d_jax.envs import actions
+from s2d_jax.envs.types import Observation
+from s2d_jax.models import dta as dta_lib
+from s2d_jax.models import loc as loc_lib
+from s2d_jax.models import topology as topo
+from s2d_jax.models.decoder import Decoder
+from s2d_jax.models.encoders import DTYPES, TextEncoder, VisionEncoder
+from s2d_jax.models.grounding import GroundingModule, spatial_encoding_batch
+
+
+@struct.dataclass
+class PolicyCarry:
+    """instr_tok [N, d], instr_mask [N], instr_emb [d] (once per episode); hist (last H
+    frames); graph (topology); loc_ring [Δ] explored counts; t [] steps taken."""
+
+    instr_tok: jax.Array
+    instr_mask: jax.Array
+    instr_emb: jax.Array
+    hist: dta_lib.HistoryBuffer
+    graph: topo.GraphState
+    loc_ring: jax.Array
+    t: jax.Array
+
+
+def validate_model_config(c: ModelConfig, env: EnvConfig) -> None:
+    """Raise one ``ValueError`` naming the offending ModelConfig field."""
+    validate_env_config(env)
+    checks = [
+        (c.compute_dtype in DTYPES, "compute_dtype", f"one of {tuple(DTYPES)}"),
+        (c.d_h > 0 and c.d_h % c.num_heads == 0, "d_h", "positive, divisible by num_heads"),
+        (c.num_heads > 0, "num_heads", "positive"),
+        (c.lm_dim > 0 and c.lm_dim % c.num_heads == 0, "lm_dim",
+         "positive, divisible by num_heads"),
+        (c.history >= 1, "history", ">= 1"),
+        (1 <= c.key_frames <= c.history, "key_frames", "in [1, history]"),
+        (c.max_nodes >= 2, "max_nodes", ">= 2"),
+        (c.node_spacing > 0, "node_spacing", "> 0"),
+        (c.stagnation_window >= 1, "stagnation_window", ">= 1"),
+        (0.0 <= c.frontier_bearing_deg < env.camera.fov_deg / 2, "frontier_bearing_deg",
+         f"in [0, fov_deg / 2 = {env.camera.fov_deg / 2})"),
+        (c.decoder_layers >= 1 and c.text_layers >= 0 and c.lm_layers >= 0,
+         "decoder_layers/text_layers/lm_layers", "decoder_layers >= 1, others >= 0"),
+        (c.cnn_width >= 1 and c.vocab_size >= 1, "cnn_width/vocab_size", ">= 1"),
+        (c.loc_eps > 0, "loc_eps", "> 0"),
+    ]
+    need = dta_lib.prompt_length(c.key_frames, env.perception.m_max)
+    checks.append((c.prompt_len >= need, "prompt_len",
+                   f">= {need} (2 + key_frames * (6 + 3 * perception.m_max))"))
+    for ok, name, want in checks:
+        if not ok:
+            got = ", ".join(f"{n}={getattr(c, n)!r}" for n in name.split("/"))
+            raise ValueError(f"ModelConfig.{name} must be {want}; got {got}")
+
+
+class S2DNet(nn.Module):
+    """All learned parts of the policy; methods ``encode_instruction`` and ``step``."""
+
+    model_cfg: ModelConfig
+    env_cfg: EnvConfig
+
+    def setup(self):
+        c, cam = self.model_cfg, self.env_cfg.camera
+        dt = DTYPES[c.compute_dtype]
+        self.vision = VisionEncoder(c.d_h, c.cnn_width, dtype=dt)
+        self.text = TextEncoder(c.vocab_size, c.d_h, c.num_heads, c.text_layers, dtype=dt)
+        self.grounding = GroundingModule(c.d_h, c.semantic_enhancement, dtype=dt)
+        self.topology = topo.TopologyFusion(c.d_h, c.num_heads, cam.d_sens, dtype=dt)
+        self.node_proj = nn.Dense(c.d_h, use_bias=False, dtype=dt)
+        self.frontier_bias = self.param("frontier_bias", nn.initializers.normal(0.1),
+                                        (3, c.d_h))
+        self.dta = dta_lib.DTAModule(c.d_h, c.key_frames, c.prompt_len, c.lm_dim, c.lm_layers,
+                                     c.num_heads, cam.d_sens, c.dta, c.sparse_grounding,
+                                     dtype=dt)
+        self.loc = loc_lib.LocModule(c.d_h, cam.d_sens, c.loc_eps, c.loc, dtype=dt)
+        self.decoder = Decoder(actions.num_actions(self.env_cfg.preset), c.num_heads,
+                               c.decoder_layers, dtype=dt)
+
+    def encode_instruction(self, tokens, mask):
+        """tokens [N], mask [N] -> (H_tok [N, d], ē [d])."""
+        return self.text(tokens, mask.astype(bool))
+
+    def step(self, carry: PolicyCarry, obs: Observation):
+        c, cam = self.model_cfg, self.env_cfg.camera
+        e_bar = carry.instr_emb
+        f_base = self.vision(obs.rgb)
+        k = obs.proposals.box.shape[0]
+        boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
+        phi, phi_ok = spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens,
+                                             cam.pitch_deg)
+        f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
+                                    obs.proposals.valid.astype(bool))
+        graph, f_idx, f_new = topo.update_graph(
+            carry.graph, obs.pose_est, obs.depth, spacing=c.node_spacing,
+            bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=cam.fov_deg,
+            pitch_deg=cam.pitch_deg, d_sens=cam.d_sens)
+        h_t = self.topology(f_hat, graph, obs.pose_est)
+        node_e = self.node_proj(h_t)
+        graph = topo.write_embeddings(graph, node_e, node_e[None] + self.frontier_bias,
+                                      f_idx, f_new)
+        h_tilde, m_t, alpha, key_idx, key_valid, prompt = self.dta(
+            h_t, e_bar, carry.hist, obs.pose_est, carry.t)
+        ring, stagnant = loc_lib.stagnation_update(carry.loc_ring, carry.t,
+                                                   jnp.sum(graph.explored).astype(jnp.int32))
+        e_loc, loc_active, loc_target = self.loc(graph, e_bar, obs.pose_est, stagnant)
+        logits = self.decoder(h_tilde, h_t, m_t, e_loc, carry.instr_tok, carry.instr_mask)
+        g = obs.grounding
+        hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
+                                    g.color, phi[k:], phi_ok[k:], g.valid.astype(bool))
+        carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
+        aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid, "eta": eta,
+               "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,
+               "prompt": prompt, "num_nodes": graph.count}
+        return carry, logits, aux
+
+    def init_all(self, obs: Observation):
+        tok, e_bar = self.encode_instruction(obs.tokens, obs.token_mask)
+        carry = empty_carry(self.model_cfg, obs, tok, e_bar)
+        return self.step(carry, obs)
+
+
+def empty_carry(c: ModelConfig, obs: Observation, instr_tok, instr_emb) -> PolicyCarry:
+    dt = DTYPES[c.compute_dtype]
+    return PolicyCarry(
+        instr_tok=instr_tok.astype(dt), instr_mask=obs.token_mask.astype(bool),
+        instr_emb=instr_emb.astype(dt),
+        hist=dta_lib.init_history(c.history, c.d_h, obs.grounding.category.shape[0], dt),
+        graph=topo.init_graph(c.max_nodes, c.d_h, dt),
+        loc_ring=loc_lib.init_ring(c.stagnation_window), t=jnp.zeros((), jnp.int32))
+
+
+@dataclass(frozen=True)
+class S2DPolicy:
+    """Static configuration only; params and carry flow through the arguments."""
+
+    model_cfg: ModelConfig
+    env_cfg: EnvConfig
+
+    @property
+    def net(self) -> S2DNet:
+        return S2DNet(self.model_cfg, self.env_cfg)
+
+    @property
+    def num_actions(self) -> int:
+        return actions.num_actions(self.env_cfg.preset)
+
+    def _check_obs(self, obs: Observation) -> None:
+        cam = self.env_cfg.camera
+        if obs.rgb.shape != (cam.height, cam.width, 3):
+            raise ValueError(f"Observation.rgb has shape {obs.rgb.shape}; EnvConfig.camera "
+                             f"says {(cam.height, cam.width, 3)} (pass one unbatched obs)")
+        m = obs.grounding.category.shape[0]
+        need = dta_lib.prompt_length(self.model_cfg.key_frames, m)
+        if self.model_cfg.prompt_len < need:
+            raise ValueError(f"ModelConfig.prompt_len={self.model_cfg.prompt_len} is too short "
+                             f"for M={m} grounding outputs; need >= {need}")
+
+    def init(self, key: jax.Array, obs: Observation):
+        """Parameters (a pytree of float32 arrays) from one unbatched observation."""
+        self._check_obs(obs)
+        return self.net.init(key, obs, method=S2DNet.init_all)["params"]
+
+    def initial_carry(self, params, obs: Observation) -> PolicyCarry:
+        """Episode start: encodes the instruction once; empty history, graph and LOC ring."""
+        tok, e_bar = self.net.apply({"params": params}, obs.tokens, obs.token_mask,
+                                    method=S2DNet.encode_instruction)
+        return empty_carry(self.model_cfg, obs, tok, e_bar)
+
+    def step(self, params, carry: PolicyCarry, obs: Observation):
+        """-> (carry, logits [A] float32, aux dict)."""
+        chex.assert_rank(obs.rgb, 3)
+        return self.net.apply({"params": params}, carry, obs, method=S2DNet.step)
+
+
+def make_policy(model_cfg: ModelConfig, env_cfg: EnvConfig) -> S2DPolicy:
+    validate_model_config(model_cfg, env_cfg)
+    return S2DPolicy(model_cfg, env_cfg)
+
+
+def policy_step_batched(policy: S2DPolicy, params, carry: PolicyCarry, obs: Observation):
+    """vmap of ``policy.step`` over a leading batch axis of carry and obs (params shared)."""
+    return jax.vmap(policy.step, in_axes=(None, 0, 0))(params, carry, obs)
+
+
+def param_count(params) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))

@@ -1,0 +1,98 @@
+"""LOC: stagnation, frontier scoring and the LOC cue against hand numbers."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from s2d_jax.models import loc as L
+from s2d_jax.models import topology as T
+
+FAST = {"xla_backend_optimization_level": 0}  # tiny programs: compile time dominates
+_jit = functools.partial(jax.jit, compiler_options=FAST)
+
+
+def test_select_frontier_hand_scores():
+    # ē = (1, 0). Frontier = nodes 0, 1, 2 (node 3 is explored, not a frontier).
+    # cos: e0 = (1, 0) -> 1, e1 = (0, 1) -> 0, e2 = (−1, 0) -> −1  =>  s̄ = 1, 0.5, 0.
+    # d_G = 10, 4, 2 (node 3: 0, ignored) -> d_min = 2, d_max = 10:
+    # d̄ = 8/8, 2/8, 0/8 = 1, 0.25, 0  =>  score = 0, 0.25, 0  =>  v* = 1.
+    emb = jnp.array([[1.0, 0], [0, 1], [-1, 0], [1, 0]])
+    dist = jnp.array([10.0, 4, 2, 0])
+    mask = jnp.array([True, True, True, False])
+    idx, valid = L.select_frontier(emb, jnp.array([1.0, 0]), dist, mask)
+    assert int(idx) == 1 and bool(valid)
+    # scaled ē and embeddings (cosine is scale-free) and d_G = 3, 4, 2: d_min 2, d_max 4
+    # -> d̄ = 0.5, 1, 0; score = 1 − 0.5 = 0.5, 0.5 − 1 = −0.5, 0 − 0 = 0 -> v* = 0.
+    idx, _ = L.select_frontier(3 * emb, jnp.array([5.0, 0]), jnp.array([3.0, 4, 2, 0]), mask)
+    assert int(idx) == 0
+
+
+def test_select_frontier_single_and_empty():
+    emb = jnp.array([[1.0, 0], [0, 1]])
+    # one frontier node: d_min = d_max -> d̄ = 0/(0 + ε) = 0; it is selected
+    idx, valid = L.select_frontier(emb, jnp.array([1.0, 0]), jnp.array([5.0, 7.0]),
+                                   jnp.array([False, True]))
+    assert int(idx) == 1 and bool(valid)
+    idx, valid = L.select_frontier(emb, jnp.array([1.0, 0]), jnp.array([jnp.inf, 7.0]),
+                                   jnp.zeros(2, bool))
+    assert not bool(valid) and int(idx) == 0
+
+
+def test_stagnation_hand_sequence():
+    # Δ = 3; explored counts per step t = 0..8: 1 1 1 1 2 2 2 2 3.
+    # stagnant iff t ≥ 3 and count(t) == count(t − 3):
+    # t=3: 1 == 1 yes; t=4: 2 vs 1 no; t=5: 2 vs 1 no; t=6: 2 vs 1 no; t=7: 2 == 2 yes;
+    # t=8: 3 vs 2 no. (t < 3: never.)
+    counts = [1, 1, 1, 1, 2, 2, 2, 2, 3]
+    expected = [False, False, False, True, False, False, False, True, False]
+    ring = L.init_ring(3)
+    upd = jax.jit(L.stagnation_update)
+    got = []
+    for t, c in enumerate(counts):
+        ring, s = upd(ring, jnp.int32(t), jnp.int32(c))
+        got.append(bool(s))
+    assert got == expected
+
+
+@pytest.fixture(scope="module")
+def graph_and_module():
+    # a star: explored node 0 (current) linked to frontiers 1, 2, 3 at 6, 4, 5 m
+    v = 6
+    adj = np.zeros((v, v), bool)
+    adj[0, 1:4] = adj[1:4, 0] = True
+    dist = np.full((v, v), np.inf, np.float32)
+    edge = np.array([0.0, 6, 4, 5])
+    dist[:4, :4] = edge[:, None] + edge[None, :]
+    np.fill_diagonal(dist[:4, :4], 0.0)
+    g = T.init_graph(v, 4).replace(
+        pos=jnp.array([[0.0, 0, 0], [6, 0, 0], [0, 4, 0], [0, -5, 0], [0, 0, 0], [0, 0, 0]]),
+        emb=jnp.asarray(np.random.RandomState(0).randn(v, 4), jnp.float32),
+        valid=jnp.arange(v) < 4, explored=jnp.arange(v) == 0, adj=jnp.asarray(adj),
+        dist=jnp.asarray(dist), count=jnp.int32(4))
+    mod = L.LocModule(4, 100.0)
+    params = _jit(mod.init)(jax.random.PRNGKey(0), g, jnp.ones(4), jnp.zeros(4), True)
+    return g, params
+
+
+def test_loc_cue_only_when_stagnant_with_frontier(graph_and_module):
+    g, params = graph_and_module
+    e_bar = jnp.array([1.0, 0.5, 0.0, -1.0])
+    apply = _jit(L.LocModule(4, 100.0).apply)
+    e_loc, active, target = apply(params, g, e_bar, jnp.zeros(4), True)
+    idx, _ = L.select_frontier(g.emb, e_bar, g.dist[0], g.valid & ~g.explored)
+    assert bool(active) and int(target) == int(idx) and int(idx) in (1, 2, 3)
+    assert float(jnp.abs(e_loc).max()) > 0
+    e_loc, active, target = apply(params, g, e_bar, jnp.zeros(4), False)  # not stagnant
+    assert not bool(active) and int(target) == -1
+    np.testing.assert_array_equal(e_loc, np.zeros(4))
+    explored = g.replace(explored=g.valid)  # no frontier left
+    e_loc, active, _ = apply(params, explored, e_bar, jnp.zeros(4), True)
+    assert not bool(active)
+    np.testing.assert_array_equal(e_loc, np.zeros(4))
+    off = L.LocModule(4, 100.0, enabled=False)  # loc=False ablation: zeros always
+    e_loc, active, _ = _jit(off.apply)(params, g, e_bar, jnp.zeros(4), True)
+    assert not bool(active)
+    np.testing.assert_array_equal(e_loc, np.zeros(4))
