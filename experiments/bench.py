@@ -165,7 +165,7 @@ def _unfused(trainer, state, key):
     """The same GRPO iteration driven PyTorch-style: one jitted call per time step
     (policy, env and reward for the whole batch) from a Python loop, then the update."""
     def one_iteration(k):
-        roll = trainer.grpo_collect(state, k, python_loop=True)
+        roll = trainer.grpo_collect_loop(state, k)
         return trainer.grpo_update(state, roll, k)[1]
 
     jax.block_until_ready(one_iteration(key))

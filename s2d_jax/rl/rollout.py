@@ -62,16 +62,9 @@ def repeat_episodes(episodes: Episode, m: int) -> Episode:
     return jax.tree.map(lambda x: jnp.repeat(x, m, axis=0), episodes)
 
 
-def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
-           step_hook: Callable | None = None, hook_carry0: Any = None,
-           python_loop: bool = False) -> Rollout:
-    """Drive ``agent`` in the batched ``env`` for ``num_steps`` steps.
-
-    ``step_hook(hook_carry, state, act, next_state) -> (hook_carry, extras)``
-    runs after each env step (the composite reward lives there). With
-    ``python_loop`` the same step runs as one jitted call per time step from a
-    Python loop — the unfused baseline of the benchmark; results are identical.
-    """
+def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
+    """One time step ``(carry, key) -> (carry, Transition)`` over a batch of envs, with
+    ``carry = (agent_carry, hook_carry, env_state)``; ``unroll`` scans it."""
     step_fn = jax.vmap(env.step)
 
     def body(carry, key_t):
@@ -87,16 +80,23 @@ def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
                         extras=extras, aux=act.aux)
         return (agent_carry, hook_carry, next_state), tr
 
-    keys = jax.random.split(key, num_steps)
+    return body
+
+
+def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
+           step_hook: Callable | None = None, hook_carry0: Any = None) -> Rollout:
+    """Drive ``agent`` in the batched ``env`` for ``num_steps`` steps (one ``lax.scan``).
+
+    ``step_hook(hook_carry, state, act, next_state) -> (hook_carry, extras)``
+    runs after each env step (the composite reward lives there).
+    """
+    body = make_body(env, agent, step_hook)
     carry = (agent.init(state0), hook_carry0, state0)
-    if python_loop:
-        body_jit, trs = jax.jit(body), []
-        for t in range(num_steps):
-            carry, tr = body_jit(carry, keys[t])
-            trs.append(tr)
-        trs = jax.tree.map(lambda *x: jnp.stack(x), *trs)
-    else:
-        carry, trs = jax.lax.scan(body, carry, keys)
+    carry, trs = jax.lax.scan(body, carry, jax.random.split(key, num_steps))
+    return finish(state0, carry, trs)
+
+
+def finish(state0, carry, trs) -> Rollout:
     final = carry[2]
     return Rollout(trs, state0.info["pose"], final, final.info["step"])
 

@@ -57,7 +57,8 @@ class Trainer(NamedTuple):
     bc_step: Callable
     grpo_init: Callable
     grpo_step: Callable
-    grpo_collect: Callable  # (state, key, python_loop=False) -> Rollout (un-jitted)
+    grpo_collect: Callable  # (state, key) -> Rollout, traceable (fused inside grpo_step)
+    grpo_collect_loop: Callable  # (state, key) -> Rollout, one jitted call per time step
     grpo_update: Callable  # jitted (state, rollout, key) -> (state, metrics)
     evaluate: Callable
     evaluate_rollout: Callable
@@ -198,25 +199,50 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
             config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
         return state0, shard(rstate0), txt_emb
 
-    def grpo_rollout(params, ref_params, clip_params, key, g, python_loop=False):
-        key_prep, key_roll = jax.random.split(key)
-        prepare = jax.jit(grpo_prepare, static_argnums=3) if python_loop else grpo_prepare
-        state0, rstate0, txt_emb = prepare(params, clip_params, key_prep, g)
+    def grpo_parts(params, ref_params, clip_params, txt_emb):
         hook = reward_hook(clip_params, txt_emb, config.reward)
         agent = rollout.policy_agent(policy, params, "sample", ref_params=ref_params)
-        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0,
-                              python_loop=python_loop)
+        return agent, hook
+
+    def grpo_rollout(params, ref_params, clip_params, key, g):
+        key_prep, key_roll = jax.random.split(key)
+        state0, rstate0, txt_emb = grpo_prepare(params, clip_params, key_prep, g)
+        agent, hook = grpo_parts(params, ref_params, clip_params, txt_emb)
+        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0)
+
+    # The unfused path: the same rollout as one jitted call per time step from Python.
+    @jax.jit
+    def _loop_init(params, ref_params, clip_params, key):
+        key_prep, key_roll = jax.random.split(key)
+        state0, rstate0, txt_emb = grpo_prepare(params, clip_params, key_prep,
+                                                g_cfg.episodes_per_iter)
+        agent, _ = grpo_parts(params, ref_params, clip_params, txt_emb)
+        keys = jax.random.split(key_roll, grpo_horizon)
+        return (agent.init(state0), rstate0, state0), txt_emb, keys
+
+    @jax.jit
+    def _loop_step(params, ref_params, clip_params, txt_emb, carry, key_t):
+        agent, hook = grpo_parts(params, ref_params, clip_params, txt_emb)
+        return rollout.make_body(env, agent, hook)(carry, key_t)
+
+    def grpo_collect_loop(state: TrainState, key) -> rollout.Rollout:
+        p, r, c = state.params, state.ref_params, state.clip_params
+        carry, txt_emb, keys = _loop_init(p, r, c, jax.random.fold_in(key, 0))
+        state0, trs = carry[2], []
+        for t in range(grpo_horizon):
+            carry, tr = _loop_step(p, r, c, txt_emb, carry, keys[t])
+            trs.append(tr)
+        return rollout.finish(state0, carry, jax.tree.map(lambda *x: jnp.stack(x), *trs))
 
     def to_groups(x, g):
         """[T, G·M, ...] -> [G, M, T, ...]."""
         x = x.reshape((x.shape[0], g, -1) + x.shape[2:])
         return jnp.moveaxis(x, 0, 2)
 
-    def grpo_collect(state: TrainState, key, python_loop: bool = False):
+    def grpo_collect(state: TrainState, key):
         """Roll out M trajectories for each of G sampled episodes with π_old = state.params."""
         return grpo_rollout(state.params, state.ref_params, state.clip_params,
-                            jax.random.fold_in(key, 0),
-                            g_cfg.episodes_per_iter, python_loop)
+                            jax.random.fold_in(key, 0), g_cfg.episodes_per_iter)
 
     def grpo_step(state: TrainState, key):
         return grpo_update(state, grpo_collect(state, key), key)
@@ -313,6 +339,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     return Trainer(env=env, policy=policy, init_params=jax.jit(init_params), bc_init=bc_init,
                    bc_step=jax.jit(bc_step, donate_argnums=0), grpo_init=grpo_init,
                    grpo_step=jax.jit(grpo_step, donate_argnums=0), grpo_collect=grpo_collect,
+                   grpo_collect_loop=grpo_collect_loop,
                    grpo_update=jax.jit(grpo_update),
                    evaluate=jax.jit(evaluate), evaluate_rollout=jax.jit(evaluate_rollout),
                    evaluate_baselines=jax.jit(evaluate_baselines),
