@@ -116,13 +116,23 @@ def bench_policy(cfg, b, steps, repeats):
     return b * steps / _time(run, params, carry, state.obs, repeats=repeats)
 
 
-def bench_training(cfg, which, repeats):
-    """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s."""
+def bench_training(cfg, which, repeats, devices: int | None = None):
+    """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s.
+
+    With ``devices`` the GRPO step is sharded over a mesh of that many devices (batch
+    axis split, parameters replicated)."""
+    from jax.sharding import Mesh
+
     from s2d_jax.envs import language
     from s2d_jax.rl import clip, rollout
     from s2d_jax.rl.train import make_train
 
-    trainer = make_train(cfg)
+    mesh = None
+    if devices:
+        if devices > len(jax.devices()):
+            raise SystemExit(f"--devices {devices}: only {len(jax.devices())} device(s) present")
+        mesh = Mesh(np.array(jax.devices()[:devices]), ("data",))
+    trainer = make_train(cfg, mesh=mesh)
     g, m = cfg.grpo.episodes_per_iter, cfg.grpo.group_size
     t = cfg.grpo.horizon or cfg.env.max_steps
     key = jax.random.PRNGKey(5)
@@ -143,35 +153,32 @@ def bench_training(cfg, which, repeats):
             return rollout.unroll(trainer.env, agent, state0, key, t).transitions.action
         out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
                                                                repeats=repeats)
-    if "grpo" in which or "unfused" in which:
-        state = trainer.grpo_init(params, clip_params, key)
-        step = trainer.grpo_step
-        jax.block_until_ready(step(jax.tree.map(jnp.copy, state), key))
-        best = float("inf")
-        for i in range(repeats):
-            s = jax.tree.map(jnp.copy, state)
-            t0 = time.perf_counter()
-            jax.block_until_ready(step(s, jax.random.fold_in(key, i)))
-            best = min(best, time.perf_counter() - t0)
+    if "grpo" in which:
+        fused = lambda st, k: trainer.grpo_step(st, k)
+        best = _chained(fused, trainer.grpo_init(params, clip_params, key), key, repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
     if "unfused" in which:
-        state = trainer.grpo_init(params, clip_params, key)
-        out["unfused_agent_steps_per_s"] = agent_steps / _unfused(trainer, state, key)
+        def unfused(st, k):  # PyTorch-style: one jitted call per time step, then the update
+            return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k), k)
+        best = _chained(unfused, trainer.grpo_init(params, clip_params, key), key, repeats)
+        out["unfused_agent_steps_per_s"] = agent_steps / best
+        out["unfused_iteration_s"] = best
     return out
 
 
-def _unfused(trainer, state, key):
-    """The same GRPO iteration driven PyTorch-style: one jitted call per time step
-    (policy, env and reward for the whole batch) from a Python loop, then the update."""
-    def one_iteration(k):
-        roll = trainer.grpo_collect_loop(state, k)
-        return trainer.grpo_update(state, roll, k)[1]
-
-    jax.block_until_ready(one_iteration(key))
-    t0 = time.perf_counter()
-    jax.block_until_ready(one_iteration(jax.random.fold_in(key, 1)))
-    return time.perf_counter() - t0
+def _chained(step, state, key, repeats: int) -> float:
+    """Seconds per training iteration, chaining state as a training loop does (best of
+    ``repeats`` after a warm-up iteration that compiles)."""
+    state, m = step(state, key)
+    jax.block_until_ready(m)
+    best = float("inf")
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        state, m = step(state, jax.random.fold_in(key, i + 1))
+        jax.block_until_ready((state, m))
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def main(argv=None):
@@ -190,6 +197,8 @@ def main(argv=None):
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(ALL))
+    p.add_argument("--devices", type=int, default=None,
+                   help="shard the GRPO step over this many devices (data parallel)")
     args = p.parse_args(argv)
     which = tuple(w for w in args.only.split(",") if w)
     bad = [w for w in which if w not in ALL]
@@ -207,7 +216,8 @@ def main(argv=None):
            "batch": args.batch, "image": args.image, "objects": args.objects,
            "history": args.history, "d_h": args.d_h,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
-           "horizon": cfg.grpo.horizon or cfg.env.max_steps}
+           "horizon": cfg.grpo.horizon or cfg.env.max_steps,
+           "devices": args.devices or 1}
     b, s, r = args.batch, args.steps, args.repeats
     runners = {
         "render": lambda: {"render_frames_per_s": bench_render(cfg, b, s, r)},
@@ -223,7 +233,7 @@ def main(argv=None):
             print(f"[{name}] done in {time.perf_counter() - t0:.1f} s", flush=True)
     train_which = [w for w in which if w in ("rollout", "grpo", "unfused")]
     if train_which:
-        res.update(bench_training(cfg, train_which, r))
+        res.update(bench_training(cfg, train_which, r, args.devices))
     if "grpo_agent_steps_per_s" in res and "unfused_agent_steps_per_s" in res:
         res["fused_over_unfused"] = res["grpo_agent_steps_per_s"] / res["unfused_agent_steps_per_s"]
     res = {k: (float(np.round(v, 3)) if isinstance(v, float) else v) for k, v in res.items()}

@@ -14,12 +14,12 @@ import sys
 import time
 
 PRESET_HELP = """presets:
-  quick  32x32 RGB-D, d_h=64, H=8; CLIP 300 steps, BC 300 steps (batch 32),
-         GRPO 20 iterations of 8 episodes x 8 trajectories; 64 eval episodes a split.
-         Sized for a 2-core CPU (about 10 minutes).
-  full   64x64 RGB-D, d_h=128, H=16; CLIP 1500, BC 3000 (batch 256), GRPO 100 x (64 x 8);
-         512 eval episodes a split. Sized for one H100 (about 8 minutes).
-  smoke  tiny shapes for tests (seconds).
+  quick  (default) 32x32 RGB-D, d_h=64, H=8; CLIP 150 steps x 64 views, BC 400 steps x 8
+         expert episodes, GRPO 10 iterations of 4 episodes x 4 trajectories; 64 eval
+         episodes a split. Sized for a 2-core CPU (about 10 minutes).
+  full   64x64 RGB-D, d_h=128, H=16; CLIP 1000 x 256, BC 2000 x 64, GRPO 60 x (32 x 8);
+         256 eval episodes a split. Sized for one H100 (about 8 minutes).
+  smoke  16x16, d_h=32, a few steps of each stage (the tests' configuration).
 
 --set takes dotted keys of the typed config, e.g.
   --set bc.steps=50 --set model.d_h=32 --set env.camera.width=64 --set grpo.beta=0.05

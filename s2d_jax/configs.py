@@ -245,8 +245,9 @@ class TrainConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     reward: RewardParams = field(default_factory=RewardParams)
     reward_window: int = 8  # w: revisit window and deviation-counter cap
-    log_every: int = 10
-    checkpoint_every: int = 50
+    log_every: int = 10  # BC steps between log records (GRPO logs every iteration)
+    eval_every: int = 100  # BC steps between quick val_unseen evaluations (GRPO: every 5 iters)
+    checkpoint_every: int = 50  # BC steps (GRPO: iterations) between checkpoints
 
 
 # ----------------------------------------------------------------------------- presets
@@ -289,15 +290,25 @@ AERIALVLN_ENV = EnvConfig(
 )
 
 _PRESETS: dict[str, TrainConfig] = {
-    "quick": TrainConfig(),
+    # 2-core CPU, about 10 minutes: 32x32 views, d_h 64, BC 400 x 8 expert episodes.
+    "quick": TrainConfig(
+        clip=ClipConfig(steps=150, batch=64),
+        bc=BCConfig(steps=400, batch=8, lr=3e-3, horizon=40),
+        grpo=GRPOConfig(iterations=10, episodes_per_iter=4, group_size=4, epochs=2,
+                        minibatches=2, lr=1e-4, horizon=40),
+        eval=EvalConfig(episodes=64),
+        log_every=20, eval_every=100, checkpoint_every=100,
+    ),
+    # One H100, about 8 minutes: 64x64 views, d_h 128, H 16.
     "full": TrainConfig(
         env=EnvConfig(camera=CameraConfig(width=64, height=64)),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
-        clip=ClipConfig(steps=1500, batch=512),
-        bc=BCConfig(steps=3000, batch=256),
-        grpo=GRPOConfig(iterations=100, episodes_per_iter=64, group_size=8, epochs=2,
-                        minibatches=4),
-        eval=EvalConfig(episodes=512),
+        clip=ClipConfig(steps=1000, batch=256),
+        bc=BCConfig(steps=2000, batch=64, lr=2e-3, horizon=40),
+        grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
+                        minibatches=4, lr=1e-4, horizon=60),
+        eval=EvalConfig(episodes=256),
+        log_every=50, eval_every=250, checkpoint_every=500,
     ),
     # Tiny end-to-end configuration for the tests (compiles in about a minute on CPU).
     # The LR schedule length is fixed so that runs with more BC steps reuse the program.
@@ -310,6 +321,7 @@ _PRESETS: dict[str, TrainConfig] = {
                         minibatches=1, horizon=12),
         eval=EvalConfig(episodes=8),
         log_every=2,
+        eval_every=2,
         checkpoint_every=2,
     ),
 }

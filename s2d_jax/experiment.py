@@ -24,10 +24,11 @@ from tqdm.auto import tqdm
 from s2d_jax import viz
 from s2d_jax.configs import TrainConfig, to_dict
 from s2d_jax.envs import language, tasks
+from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
 from s2d_jax.rl import clip, rollout
 from s2d_jax.rl.checkpoint import Checkpointer
-from s2d_jax.rl.train import make_train, summarize
+from s2d_jax.rl.train import make_train
 
 STAGES = ("clip", "bc", "grpo", "eval")
 BASELINES = rollout.BASELINE_NAMES + ("bc",)
@@ -97,7 +98,7 @@ def _loop(stage, step_fn, state, stage_key, total, ckpt: Checkpointer, logger: R
         done = i + 1
         if done % config.log_every == 0 or done == total:
             m = jax.device_get(m)
-            if eval_fn is not None:
+            if eval_fn is not None and (done % config.eval_every == 0 or done == total):
                 m.update(eval_fn(state))
             logger.log(stage, done, m)
             bar.set_postfix(_postfix(m, show))
@@ -206,12 +207,12 @@ def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
     for i in range(start, total):
         state, m = trainer.grpo_step(state, jax.random.fold_in(key, i))
         done = i + 1
-        if done % max(1, config.log_every // 5) == 0 or done == total:
-            m = jax.device_get(m)
+        m = jax.device_get(m)
+        if done % 5 == 0 or done == total:
             m["eval/sr"] = quick_eval(state.params)["sr"]
-            logger.log("grpo", done, m)
-            bar.set_postfix(_postfix(m, ("train/return", "grpo/kl", "eval/sr")))
-        if done % max(1, config.checkpoint_every // 5) == 0 or done == total:
+        logger.log("grpo", done, m)
+        bar.set_postfix(_postfix(m, ("train/return", "grpo/kl", "eval/sr")))
+        if done % config.checkpoint_every == 0 or done == total:
             ckpt.save(done, state)
         bar.update(1)
     bar.close()

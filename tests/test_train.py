@@ -9,9 +9,10 @@ import pytest
 
 from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.envs import language, tasks
+from s2d_jax.envs.metrics import summarize
 from s2d_jax.rl import clip
 from s2d_jax.rl.checkpoint import Checkpointer
-from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train, summarize
+from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train
 
 # The smoke preset (16×16 views, d_h 32, BC batch 8 over a 24-step horizon, GRPO 2 groups × 2
 # trajectories) with more BC steps; the step count is not part of the compiled program, so
@@ -86,6 +87,19 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     assert all(np.array_equal(a, b) for a, b in zip(ref, bc_leaves))
     assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches
     assert int(state.skipped) == 0
+
+
+def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
+    """Repeated GRPO iterations on one batch (same episodes, same sampling noise) must raise
+    its mean composite return: the update moves π toward the better trajectories."""
+    _, bc_state, _ = bc_run
+    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(21)
+    returns = []
+    for _ in range(8):
+        state, m = trainer.grpo_step(state, key)
+        returns.append(float(m["train/return"]))
+    assert np.mean(returns[-3:]) > returns[0] + 0.02, returns
 
 
 def test_nan_update_is_skipped_and_counted():

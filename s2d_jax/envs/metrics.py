@@ -130,7 +130,9 @@ def episode_metrics(positions: jnp.ndarray, num_steps: jnp.ndarray, goal: jnp.nd
 
 # keys of the aggregated report: name -> (per-episode key, scale)
 _REPORT = {"ne": ("ne", 1.0), "sr": ("success", 100.0), "osr": ("oracle_success", 100.0),
-           "spl": ("spl", 100.0), "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0)}
+           "spl": ("spl", 100.0), "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0),
+           # Episode statistics the evaluation adds beside the benchmark metrics.
+           "steps": ("steps", 1.0), "collisions": ("collisions", 1.0)}
 
 
 def aggregate(metrics_batch: dict, mask: jnp.ndarray | None = None) -> dict:
@@ -151,9 +153,9 @@ def aggregate(metrics_batch: dict, mask: jnp.ndarray | None = None) -> dict:
 
 
 def summarize(metrics_batch: dict, mask=None) -> dict:
-    """Host-side :func:`aggregate` as Python floats plus "episodes" (for results.json)."""
+    """Host-side :func:`aggregate` as Python floats (3 decimals) plus "episodes"."""
     agg = aggregate(metrics_batch, mask)
-    out = {k: float(np.asarray(v)) for k, v in agg.items()}
+    out = {k: round(float(np.asarray(v)), 3) for k, v in agg.items()}
     first = next(iter(metrics_batch.values()))
     count = first.shape[0] if mask is None else float(np.sum(np.asarray(mask)))
     out["episodes"] = int(count)

@@ -344,22 +344,3 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                    evaluate=jax.jit(evaluate), evaluate_rollout=jax.jit(evaluate_rollout),
                    evaluate_baselines=jax.jit(evaluate_baselines),
                    evaluate_agent=evaluate_agent)
-
-
-def summarize(per_episode: dict) -> dict:
-    """Aggregate per-episode metrics (host side): SR/OSR/SPL/nDTW in %, NE in m."""
-    import numpy as np
-
-    out = {}
-    for k, v in per_episode.items():
-        v = np.asarray(v, dtype=np.float64)
-        if k == "success":
-            out["sr"] = 100.0 * v.mean()
-        elif k == "oracle_success":
-            out["osr"] = 100.0 * v.mean()
-        elif k in ("spl", "ndtw", "sdtw"):
-            out[k] = 100.0 * v.mean()
-        else:
-            out[k] = float(v.mean())
-    out["episodes"] = int(np.asarray(next(iter(per_episode.values()))).shape[0])
-    return {k: (round(float(v), 3) if k != "episodes" else v) for k, v in out.items()}

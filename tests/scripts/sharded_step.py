@@ -1,0 +1,45 @@
+"""Run the BC and GRPO steps on one device and sharded over a 4-device CPU mesh; print JSON.
+
+Executed by ``tests/test_sharding.py`` in a fresh process, because the host-platform
+device count must be set before JAX starts.
+"""
+
+import json
+import os
+import sys
+
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["JAX_PLATFORMS"] = "cpu"
+if len(sys.argv) > 1:
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh  # noqa: E402
+
+from s2d_jax.configs import apply_overrides, preset  # noqa: E402
+from s2d_jax.rl.train import make_train  # noqa: E402
+
+
+def main():
+    cfg = apply_overrides(preset("smoke"), {"bc.batch": 8})
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    single, sharded = make_train(cfg), make_train(cfg, mesh=mesh)
+    params = single.init_params(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    s1, m1 = single.bc_step(single.bc_init(params, key), key)
+    s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
+    hlo = sharded.bc_step.lower(sharded.bc_init(params, key), key).compile().as_text()
+    diffs = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+             for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params))]
+    scale = max(float(np.max(np.abs(np.asarray(a)))) for a in jax.tree.leaves(s1.params))
+    print(json.dumps({"devices": len(jax.devices()), "loss_single": float(m1["bc/loss"]),
+                      "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
+                      "param_scale": scale, "all_reduce": "all-reduce" in hlo}))
+
+
+if __name__ == "__main__":
+    main()
