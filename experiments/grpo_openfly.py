@@ -14,9 +14,9 @@ import sys
 import time
 
 PRESET_HELP = """presets:
-  quick  (default) 32x32 RGB-D, d_h=64, H=8; CLIP 150 steps x 64 views, BC 400 steps x 8
-         expert episodes, GRPO 10 iterations of 4 episodes x 4 trajectories; 64 eval
-         episodes a split. Sized for a 2-core CPU (about 10 minutes).
+  quick  (default) 32x32 RGB-D, d_h=64, H=8; CLIP 150 steps x 64 views, BC 700 steps x 8
+         expert episodes, GRPO 20 iterations of 4 episodes x 4 trajectories; 64 eval
+         episodes a split. Sized for a 2-core CPU (about 9 minutes).
   full   64x64 RGB-D, d_h=128, H=16; CLIP 1000 x 256, BC 2000 x 64, GRPO 60 x (32 x 8);
          256 eval episodes a split. Sized for one H100 (about 8 minutes).
   smoke  16x16, d_h=32, a few steps of each stage (the tests' configuration).

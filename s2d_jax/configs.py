@@ -290,11 +290,11 @@ AERIALVLN_ENV = EnvConfig(
 )
 
 _PRESETS: dict[str, TrainConfig] = {
-    # 2-core CPU, about 10 minutes: 32x32 views, d_h 64, BC 400 x 8 expert episodes.
+    # 2-core CPU, about 9 minutes: 32x32 views, d_h 64, BC 700 x 8 expert episodes.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
-        bc=BCConfig(steps=400, batch=8, lr=3e-3, horizon=40),
-        grpo=GRPOConfig(iterations=10, episodes_per_iter=4, group_size=4, epochs=2,
+        bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40),
+        grpo=GRPOConfig(iterations=20, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40),
         eval=EvalConfig(episodes=64),
         log_every=20, eval_every=100, checkpoint_every=100,

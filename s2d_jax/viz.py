@@ -121,8 +121,10 @@ def plot_frame_strip(frames: np.ndarray, key_frames: list[int], prompt_text: str
         ax.set_yticks([])
     tax = fig.add_subplot(grid[:, cols:])
     tax.axis("off")
+    prompt = "\n".join(_wrap(part, 60) for part in prompt_text.replace("}, {", "},\n{")
+                        .splitlines())
     tax.text(0, 1, "instruction:\n" + _wrap(instruction, 45) + "\n\nstructured prompt at t="
-             f"{step}:\n" + prompt_text, va="top", family="monospace", fontsize=6)
+             f"{step}:\n" + prompt, va="top", family="monospace", fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -17,3 +17,26 @@ CACHE_DIR = os.environ.setdefault(
 jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_configure(config):
+    """Start the sharded-step subprocess at once: it compiles on the second core while the
+    rest of the suite runs, and ``tests/test_sharding.py`` collects its result."""
+    import subprocess
+    import sys
+
+    if not any("test_sharding" in str(a) for a in config.args) and config.args not in (
+            [], [os.getcwd()], ["tests"]):
+        return
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    script = os.path.join(root, "tests", "scripts", "sharded_step.py")
+    config._sharded_step = subprocess.Popen(
+        [sys.executable, script, CACHE_DIR], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, cwd=root, env=env)
+
+
+def pytest_unconfigure(config):
+    proc = getattr(config, "_sharded_step", None)
+    if proc is not None and proc.poll() is None:
+        proc.kill()

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import pytest
 
@@ -83,10 +84,22 @@ def test_smoke_run_writes_every_output(full_run):
 
 
 def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
-    _, results = full_run
-    run_dir = str(tmp_path / "resumed")
-    run(config, run_dir, stages=("clip", "bc"), progress=False)  # stopped after BC
+    """A run stopped after BC: its directory holds what the full run had written by then
+    (config, the CLIP and BC checkpoints, their metrics lines). Resuming must end with the
+    same results.json as the uninterrupted run."""
+    full_dir, results = full_run
+    run_dir = tmp_path / "resumed"
+    (run_dir / "ckpt").mkdir(parents=True)
+    for stage in ("clip", "bc"):
+        shutil.copytree(os.path.join(full_dir, "ckpt", stage), run_dir / "ckpt" / stage)
+    shutil.copy(os.path.join(full_dir, "config.json"), run_dir / "config.json")
+    with open(os.path.join(full_dir, "metrics.jsonl")) as f:
+        early = [line for line in f if json.loads(line)["stage"] in ("clip", "bc")]
+    (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
-        run(config, run_dir, progress=False)
-    resumed = run(config, run_dir, resume=True, progress=False)
+        run(config, str(run_dir), progress=False)
+    resumed = run(config, str(run_dir), resume=True, progress=False)
     assert resumed == results
+    with open(run_dir / "metrics.jsonl") as f:
+        stages = [json.loads(line)["stage"] for line in f]
+    assert stages.count("grpo") == config.grpo.iterations  # GRPO replayed once, BC not at all

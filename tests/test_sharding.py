@@ -9,15 +9,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "tests", "scripts", "sharded_step.py")
 
 
-def test_sharded_bc_step_matches_single_device():
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cache = os.environ["S2D_TEST_COMPILE_CACHE"]  # set by conftest.py
-    out = subprocess.run([sys.executable, SCRIPT, cache], capture_output=True, text=True,
-                         timeout=900, cwd=ROOT, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+def test_sharded_bc_step_matches_single_device(request):
+    proc = getattr(request.config, "_sharded_step", None)  # started early by conftest.py
+    if proc is None:
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        proc = subprocess.Popen([sys.executable, SCRIPT, os.environ["S2D_TEST_COMPILE_CACHE"]],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                cwd=ROOT, env=env)
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stderr[-3000:]
+    res = json.loads(stdout.strip().splitlines()[-1])
     assert res["devices"] == 4
-    # The batch axis is split over the mesh, so gradients are summed across devices.
-    assert res["all_reduce"]
+    # The batch axis is split over the mesh: each of the 4 devices holds 2 of 8 episodes.
+    assert res["num_shards"] == 4 and res["shard_shapes"] == [[2, 4]]
     assert abs(res["loss_single"] - res["loss_sharded"]) < 1e-4 * max(1.0, res["loss_single"])
     assert res["max_param_diff"] < 1e-4 * max(1.0, res["param_scale"]), res

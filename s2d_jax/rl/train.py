@@ -64,6 +64,7 @@ class Trainer(NamedTuple):
     evaluate_rollout: Callable
     evaluate_baselines: Callable
     evaluate_agent: Callable
+    reset_batch: Callable  # (key, episodes [B], noise=None) -> batched env state (sharded)
 
 
 def make_optimizer(lr: float, total_steps: int, max_grad_norm: float):
@@ -343,4 +344,4 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                    grpo_update=jax.jit(grpo_update),
                    evaluate=jax.jit(evaluate), evaluate_rollout=jax.jit(evaluate_rollout),
                    evaluate_baselines=jax.jit(evaluate_baselines),
-                   evaluate_agent=evaluate_agent)
+                   evaluate_agent=evaluate_agent, reset_batch=reset_batch)

@@ -32,13 +32,24 @@ def main():
     key = jax.random.PRNGKey(1)
     s1, m1 = single.bc_step(single.bc_init(params, key), key)
     s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
-    hlo = sharded.bc_step.lower(sharded.bc_init(params, key), key).compile().as_text()
+    # The rollout batch really is split over the mesh: 2 of the 8 episodes per device.
+    episodes = jax.jit(lambda k: sharded_episodes(sharded, cfg, k))(key)
+    shards = {tuple(s.data.shape) for s in episodes.addressable_shards}
     diffs = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
              for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params))]
     scale = max(float(np.max(np.abs(np.asarray(a)))) for a in jax.tree.leaves(s1.params))
     print(json.dumps({"devices": len(jax.devices()), "loss_single": float(m1["bc/loss"]),
                       "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
-                      "param_scale": scale, "all_reduce": "all-reduce" in hlo}))
+                      "param_scale": scale, "shard_shapes": sorted(shards),
+                      "num_shards": len(episodes.addressable_shards)}))
+
+
+def sharded_episodes(trainer, cfg, key):
+    """Start positions of a reset batch as the sharded trainer lays it out."""
+    from s2d_jax.envs import tasks
+
+    eps = tasks.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)
+    return trainer.reset_batch(key, eps).info["pose"]
 
 
 if __name__ == "__main__":
