@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from s2d_jax.data.openfly import fail, get, load_json, xyz_rows
-from s2d_jax.envs.language import Vocabulary, build_vocabulary_from_texts
+from s2d_jax.data.openfly import fail, get, load_json, tokenized_records, xyz_rows
+from s2d_jax.envs.language import Vocabulary
 
 NUM_AERIALVLN_ACTIONS = 8
 _FLIP = np.array([1.0, -1.0, -1.0], np.float32)
@@ -103,10 +103,4 @@ def load_aerialvln(path, vocab: Vocabulary | None = None,
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise ValueError(f"{path}: field 'episodes': expected {{\"episodes\": [...]}}")
     parsed = [_parse(ep, path, i) for i, ep in enumerate(data["episodes"])]
-    if vocab is None:
-        vocab = build_vocabulary_from_texts([p["instruction"] for p in parsed])
-    out = []
-    for p in parsed:
-        ids, mask = vocab.encode(p["instruction"], max_tokens)
-        out.append(AerialVLNRecord(**p, tokens=ids, token_mask=mask))
-    return out
+    return tokenized_records(parsed, AerialVLNRecord, vocab, max_tokens)

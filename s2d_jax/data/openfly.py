@@ -145,10 +145,17 @@ def load_openfly(path, vocab: Vocabulary | None = None,
     if not isinstance(data, list):
         raise ValueError(f"{path}: expected a JSON list of episodes, got {type(data).__name__}")
     parsed = [_parse(ep, path, i) for i, ep in enumerate(data)]
+    return tokenized_records(parsed, OpenFlyRecord, vocab, max_tokens)
+
+
+def tokenized_records(parsed: list[dict], record_cls, vocab: Vocabulary | None,
+                      max_tokens: int) -> list:
+    """Records of ``record_cls`` from parsed fields plus the instruction's tokens and mask
+    (a vocabulary built from these instructions when ``vocab`` is None)."""
     if vocab is None:
         vocab = build_vocabulary_from_texts([p["instruction"] for p in parsed])
     records = []
     for p in parsed:
         ids, mask = vocab.encode(p["instruction"], max_tokens)
-        records.append(OpenFlyRecord(**p, tokens=ids, token_mask=mask))
+        records.append(record_cls(**p, tokens=ids, token_mask=mask))
     return records
