@@ -127,8 +127,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     # ------------------------------------------------------------------ init
     def init_params(key):
         key_ep, key_reset, key_pol = jax.random.split(key, 3)
-        episode = tasks.sample_split_episodes(key_ep, "train", 1, env_cfg)
-        state = reset_batch(key_reset, episode)
+        state = reset_batch(key_reset, sample_train(key_ep, 1))
         obs = jax.tree.map(lambda x: x[0], state.obs)
         return policy.init(key_pol, obs)
 
