@@ -55,8 +55,13 @@ def _config(args):
     return dataclasses.replace(cfg, env=env, model=model)
 
 
+# Jitted: run eagerly, vmapped route sampling dispatches (and compiles) primitive by
+# primitive, which costs tens of seconds before anything is timed.
+_sample_episodes = jax.jit(tasks.sample_split_episodes, static_argnums=(1, 2, 3))
+
+
 def _batch_states(env: NavEnv, b: int, key):
-    episodes = tasks.sample_split_episodes(key, "train", b, env.config)
+    episodes = _sample_episodes(key, "train", b, env.config)
     return jax.jit(jax.vmap(env.reset))(jax.random.split(key, b), episodes)
 
 
@@ -144,7 +149,7 @@ def bench_training(cfg, which, repeats, devices: int | None = None):
     agent_steps = g * m * t
     if "rollout" in which:
         episodes = rollout.repeat_episodes(
-            tasks.sample_split_episodes(key, "train", g, cfg.env), m)
+            _sample_episodes(key, "train", g, cfg.env), m)
 
         @jax.jit
         def fused_rollout(params, key):
@@ -226,21 +231,27 @@ def main(argv=None):
                                                          "mjx")},
         "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r)},
     }
+    def save():  # after every section, so a run stopped at its time limit keeps the rest
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=2)
+
     for name in which:
         if name in runners:
             t0 = time.perf_counter()
-            res.update(runners[name]())
-            print(f"[{name}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+            new = runners[name]()
+            res.update(new)
+            print(f"[{name}] done in {time.perf_counter() - t0:.1f} s: {new}", flush=True)
+            save()
     train_which = [w for w in which if w in ("rollout", "grpo", "unfused")]
     if train_which:
         res.update(bench_training(cfg, train_which, r, args.devices))
     if "grpo_agent_steps_per_s" in res and "unfused_agent_steps_per_s" in res:
         res["fused_over_unfused"] = res["grpo_agent_steps_per_s"] / res["unfused_agent_steps_per_s"]
-    res = {k: (float(np.round(v, 3)) if isinstance(v, float) else v) for k, v in res.items()}
+    res.update({k: (float(np.round(v, 3)) if isinstance(v, float) else v)
+                for k, v in res.items()})
     print(json.dumps(res, indent=2))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
+    save()
     return res
 
 
