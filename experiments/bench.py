@@ -94,8 +94,13 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
     def run(state, key):
         def body(s, k):
             a = jax.random.randint(k, (b,), 1, n)
-            return jax.vmap(env.step)(s, a), None
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[0].info["pose"]
+            s = jax.vmap(env.step)(s, a)
+            # Reduce every observation field: otherwise XLA drops the unused camera and
+            # detector work and the figure times the pose update alone.
+            used = sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(s.obs))
+            return s, used
+        s, used = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return s.info["pose"], used
 
     return b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
 

@@ -144,6 +144,12 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert ck.latest_step() == 7
+    # A restored state drives the compiled step without a recompile (resume must not pay
+    # for compiling again): restored leaves are placed like the step's own outputs.
+    restored = ck.restore(like)[0]
+    for i in range(2):
+        restored, _ = trainer.bc_step(restored, jax.random.PRNGKey(20 + i))
+    assert int(trainer.bc_step._cache_size()) == 1, "bc_step recompiled after a restore"
     other = Checkpointer(str(tmp_path / "bc"), {"preset": "other"})
     with pytest.raises(ValueError, match="written by another configuration: key 'preset'"):
         other.restore(like)

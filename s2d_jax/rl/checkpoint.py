@@ -14,6 +14,8 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -54,10 +56,22 @@ class Checkpointer:
         except (ValueError, KeyError, TypeError) as err:
             raise ValueError(f"checkpoint {self.directory} (step {step}) does not match the "
                              f"expected state structure: {str(err).splitlines()[0]}") from None
-        return restored, meta.get("extra", {})
+        return jax.tree.map(_place_like, restored, like), meta.get("extra", {})
 
     def close(self) -> None:
         self._mngr.close()
+
+
+def _place_like(restored, like):
+    """Place a restored leaf as the training steps' own arrays are placed.
+
+    Orbax returns arrays committed to a device; the jitted steps see uncommitted ones on a
+    single device, and a committed argument is another signature to ``jit``: the first step
+    after a resume would compile again. Leaves sharded over several devices keep the
+    sharding of ``like``."""
+    if isinstance(like, jax.Array) and len(like.sharding.device_set) > 1:
+        return jax.device_put(restored, like.sharding)
+    return jnp.asarray(np.asarray(restored))
 
 
 def _first_difference(a, b, path: str = "") -> str:
