@@ -299,14 +299,17 @@ _PRESETS: dict[str, TrainConfig] = {
         eval=EvalConfig(episodes=64),
         log_every=20, eval_every=100, checkpoint_every=100,
     ),
-    # One H100, about 8 minutes: 64x64 views, d_h 128, H 16.
+    # One H100 (sized for about 8 minutes; see docs/PERFORMANCE.md): 64x64 views, d_h 128,
+    # H 16. On an H100 a BC step of 64 episodes took 0.103 s, bound by the 40 sequential
+    # time steps rather than by the batch, so BC runs half the steps at twice the batch;
+    # GRPO takes 2 minibatches for the same reason.
     "full": TrainConfig(
         env=EnvConfig(camera=CameraConfig(width=64, height=64)),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
         clip=ClipConfig(steps=1000, batch=256),
-        bc=BCConfig(steps=2000, batch=64, lr=2e-3, horizon=40),
+        bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
-                        minibatches=4, lr=1e-4, horizon=60),
+                        minibatches=2, lr=1e-4, horizon=60),
         eval=EvalConfig(episodes=256),
         log_every=50, eval_every=250, checkpoint_every=500,
     ),
