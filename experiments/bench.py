@@ -205,6 +205,8 @@ def main(argv=None):
     p.add_argument("--groups", type=int, default=None, help="GRPO episodes per iteration G")
     p.add_argument("--group-size", type=int, default=None, help="GRPO trajectories per group M")
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
+    p.add_argument("--epochs", type=int, default=None, help="GRPO epochs per iteration")
+    p.add_argument("--minibatches", type=int, default=None, help="GRPO minibatches per epoch")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(ALL))
     p.add_argument("--devices", type=int, default=None,
@@ -215,11 +217,13 @@ def main(argv=None):
     if bad:
         p.error(f"--only: unknown benchmark(s) {bad}; expected some of {ALL}")
     cfg = _config(args)
-    if args.groups or args.group_size or args.horizon:
+    if args.groups or args.group_size or args.horizon or args.epochs or args.minibatches:
         grpo = dataclasses.replace(cfg.grpo, episodes_per_iter=args.groups or
                                    cfg.grpo.episodes_per_iter,
                                    group_size=args.group_size or cfg.grpo.group_size,
-                                   horizon=args.horizon or cfg.grpo.horizon)
+                                   horizon=args.horizon or cfg.grpo.horizon,
+                                   epochs=args.epochs or cfg.grpo.epochs,
+                                   minibatches=args.minibatches or cfg.grpo.minibatches)
         env = dataclasses.replace(cfg.env, max_steps=args.horizon or cfg.env.max_steps)
         cfg = dataclasses.replace(cfg, grpo=grpo, env=env)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
@@ -227,6 +231,7 @@ def main(argv=None):
            "history": args.history, "d_h": args.d_h,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
            "horizon": cfg.grpo.horizon or cfg.env.max_steps,
+           "epochs": cfg.grpo.epochs, "minibatches": cfg.grpo.minibatches,
            "devices": args.devices or 1}
     b, s, r = args.batch, args.steps, args.repeats
     runners = {
