@@ -17,7 +17,7 @@ from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_tr
 # The smoke preset (16×16 views, d_h 32, BC batch 8 over a 24-step horizon, GRPO 2 groups × 2
 # trajectories) with more BC steps; the step count is not part of the compiled program, so
 # the main-job tests reuse these executables through the compilation cache.
-CFG = apply_overrides(preset("smoke"), {"bc.steps": 300})
+CFG = apply_overrides(preset("smoke"), {"bc.steps": 200})
 N_EVAL = 48  # evaluated in chunks of eval.episodes (the compiled batch size)
 
 
