@@ -11,17 +11,35 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 import time
 
-PRESET_HELP = """presets:
-  quick  (default) 32x32 RGB-D, d_h=64, H=8; CLIP 150 steps x 64 views, BC 700 steps x 8
-         expert episodes, GRPO 20 iterations of 4 episodes x 4 trajectories; 64 eval
-         episodes a split. Sized for a 2-core CPU (about 9 minutes).
-  full   64x64 RGB-D, d_h=128, H=16; CLIP 1000 x 256, BC 2000 x 64, GRPO 60 x (32 x 8);
-         256 eval episodes a split. Sized for one H100 (about 8 minutes).
-  smoke  16x16, d_h=32, a few steps of each stage (the tests' configuration).
+# What each preset is sized for; the sizes themselves are read from the presets.
+SIZED_FOR = {"quick": "a 2-core CPU (about 9 minutes)",
+             "full": "one H100 (about 8 minutes, projected from H100 step timings)",
+             "smoke": "the tests"}
 
---set takes dotted keys of the typed config, e.g.
+
+def preset_help() -> str:
+    """The epilog's preset lines, generated from ``s2d_jax.configs`` so they cannot drift."""
+    from s2d_jax.configs import PRESET_NAMES, preset
+
+    lines = ["presets:"]
+    for name in PRESET_NAMES:
+        c = preset(name)
+        cam, g = c.env.camera, c.grpo
+        text = (f"{'(default) ' if name == 'quick' else ''}{cam.width}x{cam.height} RGB-D, "
+                f"d_h={c.model.d_h}, H={c.model.history}; CLIP {c.clip.steps} x "
+                f"{c.clip.batch} views, BC {c.bc.steps} x {c.bc.batch} expert episodes, GRPO "
+                f"{g.iterations} x ({g.episodes_per_iter} episodes x {g.group_size} "
+                f"trajectories); {c.eval.episodes} eval episodes a split. Sized for "
+                f"{SIZED_FOR.get(name, 'no stated machine')}.")
+        lines += textwrap.wrap(text, 88, initial_indent=f"  {name:<6} ",
+                               subsequent_indent=" " * 9)
+    return "\n".join(lines) + "\n\n" + SET_HELP
+
+
+SET_HELP = """--set takes dotted keys of the typed config, e.g.
   --set bc.steps=50 --set model.d_h=32 --set env.camera.width=64 --set grpo.beta=0.05
   --set reward.lam_s=0.1 --set env.dynamics=mjx --set eval.splits=val_unseen,test
 """
@@ -32,7 +50,7 @@ def parse_args(argv=None):
 
     p = argparse.ArgumentParser(
         prog="python -m experiments.grpo_openfly", description=__doc__.splitlines()[0],
-        epilog=PRESET_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=preset_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="quick", choices=PRESET_NAMES,
                    help="named configuration (default: quick)")
     p.add_argument("--run-dir", default=None,

@@ -38,6 +38,8 @@ def test_cli_help_lists_presets(capsys):
     out = capsys.readouterr().out
     for word in ("quick", "full", "--set", "--resume", "--stages"):
         assert word in out
+    full = preset("full")  # the preset lines are generated from the presets themselves
+    assert f"BC {full.bc.steps} x {full.bc.batch} expert" in " ".join(out.split())
 
 
 @pytest.fixture(scope="module")
