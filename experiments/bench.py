@@ -164,8 +164,8 @@ def bench_training(cfg, which, repeats, devices: int | None = None):
         out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
                                                                repeats=repeats)
     if "grpo" in which:
-        fused = lambda st, k: trainer.grpo_step(st, k)
-        best = _chained(fused, trainer.grpo_init(params, clip_params, key), key, repeats)
+        best = _chained(trainer.grpo_step, trainer.grpo_init(params, clip_params, key), key,
+                        repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
     if "unfused" in which:
