@@ -207,6 +207,8 @@ def main(argv=None):
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
     p.add_argument("--epochs", type=int, default=None, help="GRPO epochs per iteration")
     p.add_argument("--minibatches", type=int, default=None, help="GRPO minibatches per epoch")
+    p.add_argument("--replay", default=None, choices=("recurrent", "stored"),
+                   help="how the GRPO update re-evaluates the policy (GRPOConfig.replay)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(ALL))
     p.add_argument("--devices", type=int, default=None,
@@ -217,21 +219,20 @@ def main(argv=None):
     if bad:
         p.error(f"--only: unknown benchmark(s) {bad}; expected some of {ALL}")
     cfg = _config(args)
-    if args.groups or args.group_size or args.horizon or args.epochs or args.minibatches:
-        grpo = dataclasses.replace(cfg.grpo, episodes_per_iter=args.groups or
-                                   cfg.grpo.episodes_per_iter,
-                                   group_size=args.group_size or cfg.grpo.group_size,
-                                   horizon=args.horizon or cfg.grpo.horizon,
-                                   epochs=args.epochs or cfg.grpo.epochs,
-                                   minibatches=args.minibatches or cfg.grpo.minibatches)
+    grpo_over = {"episodes_per_iter": args.groups, "group_size": args.group_size,
+                 "horizon": args.horizon, "epochs": args.epochs,
+                 "minibatches": args.minibatches, "replay": args.replay}
+    grpo_over = {k: v for k, v in grpo_over.items() if v}
+    if grpo_over:
         env = dataclasses.replace(cfg.env, max_steps=args.horizon or cfg.env.max_steps)
-        cfg = dataclasses.replace(cfg, grpo=grpo, env=env)
+        cfg = dataclasses.replace(cfg, grpo=dataclasses.replace(cfg.grpo, **grpo_over), env=env)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "batch": args.batch, "image": args.image, "objects": args.objects,
            "history": args.history, "d_h": args.d_h,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
            "horizon": cfg.grpo.horizon or cfg.env.max_steps,
            "epochs": cfg.grpo.epochs, "minibatches": cfg.grpo.minibatches,
+           "replay": cfg.grpo.replay,
            "devices": args.devices or 1}
     b, s, r = args.batch, args.steps, args.repeats
     runners = {
@@ -241,21 +242,19 @@ def main(argv=None):
                                                          "mjx")},
         "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r)},
     }
+    for name in ("rollout", "grpo", "unfused"):
+        runners[name] = lambda name=name: bench_training(cfg, [name], r, args.devices)
     def save():  # after every section, so a run stopped at its time limit keeps the rest
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(res, f, indent=2)
 
     for name in which:
-        if name in runners:
-            t0 = time.perf_counter()
-            new = runners[name]()
-            res.update(new)
-            print(f"[{name}] done in {time.perf_counter() - t0:.1f} s: {new}", flush=True)
-            save()
-    train_which = [w for w in which if w in ("rollout", "grpo", "unfused")]
-    if train_which:
-        res.update(bench_training(cfg, train_which, r, args.devices))
+        t0 = time.perf_counter()
+        new = runners[name]()
+        res.update(new)
+        print(f"[{name}] done in {time.perf_counter() - t0:.1f} s: {new}", flush=True)
+        save()
     if "grpo_agent_steps_per_s" in res and "unfused_agent_steps_per_s" in res:
         res["fused_over_unfused"] = res["grpo_agent_steps_per_s"] / res["unfused_agent_steps_per_s"]
     res.update({k: (float(np.round(v, 3)) if isinstance(v, float) else v)

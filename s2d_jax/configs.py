@@ -226,6 +226,11 @@ class GRPOConfig:
     gamma: float = 1.0
     max_grad_norm: float = 1.0
     horizon: int = 0  # training rollout length (0: env.max_steps); evaluation always uses max_steps
+    # How the update re-evaluates π_θ on the rollout: "recurrent" replays the policy through
+    # its carry from the first frame (exact, T sequential steps); "stored" evaluates every
+    # step at once from the carry recorded at rollout time (history and graph from π_old;
+    # the gradient flows through the current step only). See rl/bc.py, stored_logits.
+    replay: str = "recurrent"
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,30 @@ def replay_logits(policy, params, obs: Observation) -> jnp.ndarray:
     return logits
 
 
+def stored_logits(policy, params, carries, obs: Observation) -> jnp.ndarray:
+    """Evaluate the policy on every recorded step at once -> logits ``[T, B, A]``.
+
+    ``carries`` ``[T, B, ...]`` are the policy carries recorded *before* each step
+    (``policy_agent(record_carry=True)``); the instruction encoding is recomputed with
+    ``params`` from the first frame, so the text encoder is trained as in the recurrent
+    replay. History buffer, graph and LOC ring stay those of the recorded run: with the
+    rollout's parameters the logits equal ``replay_logits`` exactly; after an update they
+    are a first-order approximation (the gradient reaches the current step only, as with
+    stored recurrent states in R2D2-style training). All T·B steps run as one ``vmap``,
+    so the update has no sequential depth.
+    """
+    t, b = obs.rgb.shape[:2]
+    fresh = jax.vmap(policy.initial_carry, in_axes=(None, 0))(
+        params, jax.tree.map(lambda x: x[0], obs))
+    over_t = lambda x: jnp.broadcast_to(x[None], (t,) + x.shape)
+    carries = carries.replace(instr_tok=over_t(fresh.instr_tok), instr_mask=over_t(fresh.instr_mask),
+                              instr_emb=over_t(fresh.instr_emb))
+    flat = lambda x: x.reshape((t * b,) + x.shape[2:])
+    _, logits, _ = jax.vmap(policy.step, in_axes=(None, 0, 0))(
+        params, jax.tree.map(flat, carries), jax.tree.map(flat, obs))
+    return logits.astype(jnp.float32).reshape((t, b) + logits.shape[1:])
+
+
 def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray):
     """Masked mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``."""
     logits = replay_logits(policy, params, obs)

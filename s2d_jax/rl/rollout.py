@@ -112,7 +112,7 @@ def positions(rollout: Rollout) -> jnp.ndarray:
 
 
 def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None = None,
-                 beta: float = 0.0, ref_params=None) -> Agent:
+                 beta: float = 0.0, ref_params=None, record_carry: bool = False) -> Agent:
     """The S2D policy as an agent.
 
     mode ``"sample"`` draws from π, ``"greedy"`` takes argmax (evaluation).
@@ -123,6 +123,8 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
     those parameters and ``aux["ref_logits"]`` records their logits: exactly
     what replaying the trajectory through π_ref would give, at the cost of one
     batched policy step (both parameter sets run as one ``vmap``).
+    With ``record_carry`` ``aux["carry"]`` holds π_θ's carry *before* each step, what
+    ``bc.stored_logits`` needs to re-evaluate every step at once.
     """
     if mode not in ("sample", "greedy"):
         raise ValueError(f"policy_agent mode must be 'sample' or 'greedy', got {mode!r}")
@@ -143,12 +145,15 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
 
     def act(carry, state, key):
         pc, ec = carry
+        before = jax.tree.map(lambda x: x[0], pc) if with_ref else pc
         pc, logits, aux = step(run_params, pc, state.obs)
         logits = logits.astype(jnp.float32)
         if with_ref:
             aux = jax.tree.map(lambda x: x[0], aux)
             aux["ref_logits"] = logits[1]
             logits = logits[0]
+        if record_carry:
+            aux["carry"] = before
         if mode == "greedy":
             action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         else:

@@ -36,6 +36,9 @@ from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import bc, clip, grpo, rewards, rollout
 
 
+GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and bc.stored_logits
+
+
 @struct.dataclass
 class TrainState:
     """Everything a stage needs to continue: params, optimiser, counters, RNG."""
@@ -201,7 +204,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def grpo_parts(params, ref_params, clip_params, txt_emb):
         hook = reward_hook(clip_params, txt_emb, config.reward)
-        agent = rollout.policy_agent(policy, params, "sample", ref_params=ref_params)
+        agent = rollout.policy_agent(policy, params, "sample", ref_params=ref_params,
+                                     record_carry=g_cfg.replay == "stored")
         return agent, hook
 
     def grpo_rollout(params, ref_params, clip_params, key, g):
@@ -267,7 +271,11 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
         def mb_loss(params, idx):
             obs = jax.tree.map(lambda x: select(x, idx), tr.obs)
-            logits = bc.replay_logits(policy, params, obs)
+            if g_cfg.replay == "stored":
+                carries = jax.tree.map(lambda x: select(x, idx), tr.aux["carry"])
+                logits = bc.stored_logits(policy, params, carries, obs)
+            else:
+                logits = bc.replay_logits(policy, params, obs)
             gm = lambda x: to_groups(select(x, idx), mb_g)
             return grpo.grpo_loss(to_groups(logits, mb_g), gm(tr.action), gm(logp_old),
                                   gm(ref_logits), adv[idx], gm(tr.mask), g_cfg.clip_eps,
@@ -333,6 +341,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         """``evaluate`` plus the greedy rollout itself (paths, frames, policy internals)."""
         return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key)
 
+    if g_cfg.replay not in GRPO_REPLAYS:
+        raise ValueError(f"grpo.replay={g_cfg.replay!r}: expected one of {GRPO_REPLAYS}")
     if g_cfg.episodes_per_iter % g_cfg.minibatches:
         raise ValueError(f"grpo.episodes_per_iter={g_cfg.episodes_per_iter} must be divisible "
                          f"by grpo.minibatches={g_cfg.minibatches}")
