@@ -148,6 +148,25 @@ def test_gradients_finite(base):
         assert norm > 0, part
 
 
+def test_stored_replay_matches_the_recurrent_one_at_rollout_params(base):
+    """bc.stored_logits evaluates all T steps at once from the carries recorded before each
+    step; with the rollout's parameters it reproduces the recurrent logits at every step."""
+    from s2d_jax.rl import bc
+
+    policy, params, obs, (carry0, carries, logits, _), rollout = base
+    before = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b[:-1]]),
+                                    carry0, carries)  # carry before step t, [T, ...]
+    batch1 = lambda tree: jax.tree_util.tree_map(lambda x: x[:, None], tree)  # [T, 1, ...]
+    stored = _jit(lambda p: bc.stored_logits(policy, p, batch1(before), batch1(obs))[:, 0])
+    np.testing.assert_allclose(stored(params), logits, atol=1e-4)
+    # Other parameters: step 0 (empty history and graph) still agrees; later steps read the
+    # history the rollout's parameters wrote, which the recurrent replay recomputes.
+    other = jax.tree_util.tree_map(lambda x: x * 1.5, params)
+    s, r = np.asarray(stored(other)), np.asarray(rollout(other, obs)[2])
+    np.testing.assert_allclose(s[0], r[0], atol=1e-4)
+    assert np.abs(s[1:] - r[1:]).max() > 1e-3
+
+
 def test_batched_bfloat16_step(base):
     _, params, obs, (carry0, _, logits_f32, _), _ = base
     bf16 = P.make_policy(dataclasses.replace(MC, compute_dtype="bfloat16"), ENV)

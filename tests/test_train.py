@@ -186,37 +186,3 @@ def test_unknown_replay_error():
     with pytest.raises(ValueError, match="grpo.replay='parallel'"):
         make_train(bad)
 
-
-@pytest.fixture(scope="module")
-def recorded(trainer, bc_run):
-    """A sampled rollout of the BC policy with the carry recorded before every step."""
-    from s2d_jax.rl import rollout
-
-    _, state, _ = bc_run
-    episodes = tasks.sample_split_episodes(jax.random.PRNGKey(30), "train", 4, CFG.env)
-
-    @jax.jit
-    def run(params, key):
-        state0 = trainer.reset_batch(key, episodes)
-        agent = rollout.policy_agent(trainer.policy, params, "sample", record_carry=True)
-        return rollout.unroll(trainer.env, agent, state0, key, CFG.grpo.horizon).transitions
-
-    return state.params, jax.device_get(run(state.params, jax.random.PRNGKey(31)))
-
-
-def test_stored_replay_equals_recurrent_replay_at_rollout_params(trainer, recorded):
-    from s2d_jax.rl import bc
-
-    params, tr = recorded
-    stored = jax.jit(lambda p: bc.stored_logits(trainer.policy, p, tr.aux["carry"], tr.obs))
-    recurrent = jax.jit(lambda p: bc.replay_logits(trainer.policy, p, tr.obs))
-    # With the rollout's own parameters every recorded carry is the one the recurrent
-    # replay rebuilds, so both equal the logits the rollout acted on, at every step.
-    np.testing.assert_allclose(stored(params), tr.logits, atol=1e-4)
-    np.testing.assert_allclose(recurrent(params), tr.logits, atol=1e-4)
-    # With other parameters only step 0 (empty history and graph) still agrees: later steps
-    # read the history π_old wrote, which the recurrent replay recomputes.
-    other = jax.tree.map(lambda x: x * 1.5, params)
-    s, r = np.asarray(stored(other)), np.asarray(recurrent(other))
-    np.testing.assert_allclose(s[0], r[0], atol=1e-4)
-    assert np.abs(s[1:] - r[1:]).max() > 1e-3
