@@ -51,7 +51,8 @@ def _config(args):
     env = dataclasses.replace(
         cfg.env, camera=CameraConfig(width=args.image, height=args.image),
         scene=dataclasses.replace(cfg.env.scene, num_objects=args.objects))
-    model = dataclasses.replace(cfg.model, history=args.history, d_h=args.d_h)
+    model = dataclasses.replace(cfg.model, history=args.history, d_h=args.d_h,
+                                compute_dtype=args.dtype)
     return dataclasses.replace(cfg, env=env, model=model)
 
 
@@ -202,6 +203,8 @@ def main(argv=None):
     p.add_argument("--objects", type=int, default=64)
     p.add_argument("--history", type=int, default=8)
     p.add_argument("--d-h", type=int, default=64)
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+                   help="policy compute dtype (parameters stay float32)")
     p.add_argument("--groups", type=int, default=None, help="GRPO episodes per iteration G")
     p.add_argument("--group-size", type=int, default=None, help="GRPO trajectories per group M")
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
@@ -228,7 +231,7 @@ def main(argv=None):
         cfg = dataclasses.replace(cfg, grpo=dataclasses.replace(cfg.grpo, **grpo_over), env=env)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "batch": args.batch, "image": args.image, "objects": args.objects,
-           "history": args.history, "d_h": args.d_h,
+           "history": args.history, "d_h": args.d_h, "dtype": args.dtype,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
            "horizon": cfg.grpo.horizon or cfg.env.max_steps,
            "epochs": cfg.grpo.epochs, "minibatches": cfg.grpo.minibatches,

@@ -89,9 +89,14 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     assert int(state.skipped) == 0
 
 
-def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
+@pytest.mark.parametrize("replay", ["recurrent", "stored"])
+def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params, replay):
     """Repeated GRPO iterations on one batch (same episodes, same sampling noise) must raise
-    its mean composite return: the update moves π toward the better trajectories."""
+    its mean composite return: the update moves π toward the better trajectories. Both
+    replays of the update (GRPOConfig.replay) must learn."""
+    if replay != CFG.grpo.replay:
+        trainer = make_train(dataclasses.replace(
+            CFG, grpo=dataclasses.replace(CFG.grpo, replay=replay)))
     _, bc_state, _ = bc_run
     state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
@@ -99,6 +104,7 @@ def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
     for _ in range(8):
         state, m = trainer.grpo_step(state, key)
         returns.append(float(m["train/return"]))
+    assert int(trainer.grpo_step._cache_size()) == 1, "grpo_step recompiled"
     assert np.mean(returns[-3:]) > returns[0] + 0.02, returns
 
 
