@@ -167,6 +167,23 @@ def test_stored_replay_matches_the_recurrent_one_at_rollout_params(base):
     assert np.abs(s[1:] - r[1:]).max() > 1e-3
 
 
+def test_agent_records_the_carry_before_its_step(base):
+    """policy_agent(record_carry=True) puts the carry the step *started from* in aux."""
+    from types import SimpleNamespace
+
+    from s2d_jax.rl import rollout as R
+
+    policy, params, obs, (carry0, carries, logits, _), _ = base
+    agent = R.policy_agent(policy, params, "greedy", record_carry=True)
+    batch1 = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # [1, ...]
+    at = lambda tree, t: jax.tree_util.tree_map(lambda x: x[t], tree)
+    act = _jit(lambda c, o: agent.act((c, None), SimpleNamespace(obs=o), jax.random.key(0,
+                                                                       impl="rbg"))[1])
+    out = act(batch1(at(carries, 4)), batch1(at(obs, 5)))  # step t = 5 from the carry after t = 4
+    chex.assert_trees_all_close(out.aux["carry"], batch1(at(carries, 4)))
+    np.testing.assert_allclose(out.logits[0], logits[5], atol=1e-5)
+
+
 def test_batched_bfloat16_step(base):
     _, params, obs, (carry0, _, logits_f32, _), _ = base
     bf16 = P.make_policy(dataclasses.replace(MC, compute_dtype="bfloat16"), ENV)

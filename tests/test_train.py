@@ -89,14 +89,9 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     assert int(state.skipped) == 0
 
 
-@pytest.mark.parametrize("replay", ["recurrent", "stored"])
-def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params, replay):
+def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
     """Repeated GRPO iterations on one batch (same episodes, same sampling noise) must raise
-    its mean composite return: the update moves π toward the better trajectories. Both
-    replays of the update (GRPOConfig.replay) must learn."""
-    if replay != CFG.grpo.replay:
-        trainer = make_train(dataclasses.replace(
-            CFG, grpo=dataclasses.replace(CFG.grpo, replay=replay)))
+    its mean composite return: the update moves π toward the better trajectories."""
     _, bc_state, _ = bc_run
     state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
@@ -104,8 +99,22 @@ def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params, repla
     for _ in range(8):
         state, m = trainer.grpo_step(state, key)
         returns.append(float(m["train/return"]))
-    assert int(trainer.grpo_step._cache_size()) == 1, "grpo_step recompiled"
     assert np.mean(returns[-3:]) > returns[0] + 0.02, returns
+
+
+def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_params):
+    """grpo.replay="stored" traces to a step with the same state and metrics as the
+    recurrent one (traced only: its numerics are tested at the policy level, in
+    tests/test_policy.py, where compiling costs seconds instead of a minute)."""
+    stored = make_train(dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo,
+                                                                          replay="stored")))
+    state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(21)
+    out_s = jax.eval_shape(stored.grpo_step, state, key)
+    out_r = jax.eval_shape(trainer.grpo_step, state, key)
+    assert jax.tree.structure(out_s) == jax.tree.structure(out_r)
+    for a, b in zip(jax.tree.leaves(out_s), jax.tree.leaves(out_r)):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
 
 
 def test_nan_update_is_skipped_and_counted():
