@@ -13,7 +13,6 @@ events), ``ckpt/<stage>/`` (orbax), ``results.json``, ``results.md``,
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
@@ -30,12 +29,6 @@ from s2d_jax.models.dta import prompt_to_text
 from s2d_jax.rl import clip, rollout
 from s2d_jax.rl.checkpoint import Checkpointer
 from s2d_jax.rl.train import make_train
-
-# One trainer per configuration per process: a repeated or resumed run in the same process
-# (a notebook, the tests) reuses the compiled steps. Tracing a step again after other
-# stages were skipped lowers to a module that differs in its private function numbering,
-# so even the persistent compilation cache would miss and compile it once more.
-_trainer_for = functools.lru_cache(maxsize=2)(make_train)
 
 STAGES = ("clip", "bc", "grpo", "eval")
 BASELINES = rollout.BASELINE_NAMES + ("bc",)
@@ -134,7 +127,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     logger = RunLogger(run_dir, resume)
     root = jax.random.PRNGKey(config.seed)
     k_clip, k_init, k_bc, k_grpo, k_eval = (jax.random.fold_in(root, i) for i in range(5))
-    trainer = _trainer_for(config)
+    trainer = make_train(config)  # cached: a resumed run in this process reuses its steps
     env_cfg = config.env
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
     val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)

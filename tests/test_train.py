@@ -15,9 +15,10 @@ from s2d_jax.rl.checkpoint import Checkpointer
 from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train
 
 # The smoke preset (16×16 views, d_h 32, BC batch 8 over a 24-step horizon, GRPO 2 groups × 2
-# trajectories) with more BC steps; the step count is not part of the compiled program, so
-# the main-job tests reuse these executables through the compilation cache.
-CFG = apply_overrides(preset("smoke"), {"bc.steps": 200})
+# trajectories), the configuration of tests/test_main_job.py: make_train keeps one trainer
+# per configuration per process, so these tests reuse the steps the main-job run compiled.
+CFG = apply_overrides(preset("smoke"), {"eval.splits": "val_unseen"})
+BC_STEPS = 200  # more than the preset's: the tests drive bc_step themselves
 N_EVAL = 48  # evaluated in chunks of eval.episodes (the compiled batch size)
 
 
@@ -41,13 +42,13 @@ def val_unseen():
 
 @pytest.fixture(scope="module")
 def bc_run(trainer):
-    """BC for CFG.bc.steps steps; returns (initial params, final state, losses)."""
+    """BC for BC_STEPS steps; returns (initial params, final state, losses)."""
     params0 = trainer.init_params(jax.random.PRNGKey(0))
     state = trainer.bc_init(params0, jax.random.PRNGKey(1))
     losses = []
-    for i in range(CFG.bc.steps):
+    for i in range(BC_STEPS):
         state, m = trainer.bc_step(state, jax.random.fold_in(jax.random.PRNGKey(2), i))
-        if i % 10 == 0 or i == CFG.bc.steps - 1:
+        if i % 10 == 0 or i == BC_STEPS - 1:
             losses.append(float(m["bc/loss"]))
     return params0, state, losses
 

@@ -20,6 +20,7 @@ axis and parameters stay replicated (data parallelism by ``jax.sharding``).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -97,6 +98,12 @@ def guarded_update(optimizer, state: TrainState, loss, grads) -> tuple[TrainStat
     return state, ok
 
 
+# One trainer per (configuration, mesh) per process. Its functions are pure, so sharing is
+# safe, and a repeated or resumed run in the same process (a notebook, the tests) reuses the
+# compiled steps: tracing a step anew in a process with another tracing history lowers to
+# a module whose private function numbering differs, so even the persistent compilation
+# cache would miss and compile it once more.
+@functools.lru_cache(maxsize=8)
 def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     """Build the trainer's pure functions for ``config`` (see module docstring)."""
     env = NavEnv(config.env)
