@@ -31,6 +31,7 @@ import numpy as np
 from s2d_jax.configs import CameraConfig, SceneConfig, preset
 from s2d_jax.envs import actions, camera, scene, tasks
 from s2d_jax.envs.nav_env import NavEnv
+from s2d_jax.rl.train import GRPO_REPLAYS
 
 ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
 
@@ -210,7 +211,7 @@ def main(argv=None):
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
     p.add_argument("--epochs", type=int, default=None, help="GRPO epochs per iteration")
     p.add_argument("--minibatches", type=int, default=None, help="GRPO minibatches per epoch")
-    p.add_argument("--replay", default=None, choices=("recurrent", "stored"),
+    p.add_argument("--replay", default=None, choices=GRPO_REPLAYS,
                    help="how the GRPO update re-evaluates the policy (GRPOConfig.replay)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(ALL))

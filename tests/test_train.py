@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -111,11 +112,8 @@ def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_pa
                                                                           replay="stored")))
     state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
-    out_s = jax.eval_shape(stored.grpo_step, state, key)
-    out_r = jax.eval_shape(trainer.grpo_step, state, key)
-    assert jax.tree.structure(out_s) == jax.tree.structure(out_r)
-    for a, b in zip(jax.tree.leaves(out_s), jax.tree.leaves(out_r)):
-        assert (a.shape, a.dtype) == (b.shape, b.dtype)
+    chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.grpo_step, state, key),
+                                                  jax.eval_shape(trainer.grpo_step, state, key))
 
 
 def test_nan_update_is_skipped_and_counted():

@@ -51,7 +51,8 @@ def stored_logits(policy, params, carries, obs: Observation) -> jnp.ndarray:
     fresh = jax.vmap(policy.initial_carry, in_axes=(None, 0))(
         params, jax.tree.map(lambda x: x[0], obs))
     over_t = lambda x: jnp.broadcast_to(x[None], (t,) + x.shape)
-    carries = carries.replace(instr_tok=over_t(fresh.instr_tok), instr_mask=over_t(fresh.instr_mask),
+    carries = carries.replace(instr_tok=over_t(fresh.instr_tok),
+                              instr_mask=over_t(fresh.instr_mask),
                               instr_emb=over_t(fresh.instr_emb))
     flat = lambda x: x.reshape((t * b,) + x.shape[2:])
     _, logits, _ = jax.vmap(policy.step, in_axes=(None, 0, 0))(

@@ -36,7 +36,6 @@ from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import bc, clip, grpo, rewards, rollout
 
-
 GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and bc.stored_logits
 
 
