@@ -107,7 +107,7 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
     return b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
 
 
-def bench_policy(cfg, b, steps, repeats):
+def bench_policy(cfg, b, steps, repeats, profile: str | None = None):
     from s2d_jax.models.policy import make_policy
 
     env = NavEnv(cfg.env)
@@ -125,10 +125,14 @@ def bench_policy(cfg, b, steps, repeats):
             return c, logits.sum()
         return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.float32))[1]
 
-    return b * steps / _time(run, params, carry, state.obs, repeats=repeats)
+    per_s = b * steps / _time(run, params, carry, state.obs, repeats=repeats)
+    if profile:
+        from experiments.profile import profile_breakdown
+        profile_breakdown("policy", run, lambda: (params, carry, state.obs), profile)
+    return per_s
 
 
-def bench_training(cfg, which, repeats, devices: int | None = None):
+def bench_training(cfg, which, repeats, devices: int | None = None, profile: str | None = None):
     """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s.
 
     With ``devices`` the GRPO step is sharded over a mesh of that many devices (batch
@@ -170,6 +174,10 @@ def bench_training(cfg, which, repeats, devices: int | None = None):
                         repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
+        if profile:  # grpo_step donates its state: a fresh copy for each traced call
+            from experiments.profile import profile_breakdown
+            profile_breakdown("grpo", trainer.grpo_step,
+                              lambda: (trainer.grpo_init(params, clip_params, key), key), profile)
     if "unfused" in which:
         def unfused(st, k):  # PyTorch-style: one jitted call per time step, then the update
             return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k), k)
@@ -215,6 +223,9 @@ def main(argv=None):
                    help="how the GRPO update re-evaluates the policy (GRPOConfig.replay)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(ALL))
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="after timing policy/grpo, trace one more call into DIR and write "
+                        "the device time per named scope (experiments/profile.py)")
     p.add_argument("--devices", type=int, default=None,
                    help="shard the GRPO step over this many devices (data parallel)")
     args = p.parse_args(argv)
@@ -244,10 +255,11 @@ def main(argv=None):
         "env": lambda: {"env_steps_per_s": bench_env(cfg, b, s, r)},
         "mjx": lambda: {"env_steps_per_s_mjx": bench_env(cfg, args.mjx_batch or b, s, r,
                                                          "mjx")},
-        "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r)},
+        "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r, args.profile)},
     }
     for name in ("rollout", "grpo", "unfused"):
-        runners[name] = lambda name=name: bench_training(cfg, [name], r, args.devices)
+        runners[name] = lambda name=name: bench_training(cfg, [name], r, args.devices,
+                                                         args.profile)
     def save():  # after every section, so a run stopped at its time limit keeps the rest
         if args.json:
             with open(args.json, "w") as f:

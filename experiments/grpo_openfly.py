@@ -63,6 +63,10 @@ def parse_args(argv=None):
     p.add_argument("--stages", default="clip,bc,grpo,eval",
                    help="comma-separated subset of clip,bc,grpo,eval (default: all)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.add_argument("--precompile", default="auto", choices=("auto", "on", "off"),
+                   help="compile the BC and GRPO steps and the evaluation rollouts in a "
+                        "background thread while the earlier stages run (auto: on for a GPU "
+                        "or TPU, off on CPU, where compiling competes for the same cores)")
     return p.parse_args(argv)
 
 
@@ -99,8 +103,9 @@ def main(argv=None) -> int:
 
     t0 = time.time()
     try:
+        precompile = {"auto": None, "on": True, "off": False}[args.precompile]
         results = run(config, run_dir, stages, resume=args.resume,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, precompile=precompile)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ events), ``ckpt/<stage>/`` (orbax), ``results.json``, ``results.md``,
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import time
@@ -109,9 +110,48 @@ def _loop(stage, step_fn, state, stage_key, total, ckpt: Checkpointer, logger: R
     return state
 
 
+class Precompiler:
+    """Compiles the later stages' jitted steps in a background thread.
+
+    XLA compilation is host work: while the accelerator trains the image–text encoder and
+    behaviour-clones, one host thread lowers and compiles the GRPO step and the evaluation
+    rollouts (``jit(f).lower(*args).compile()`` fills the same cache that ``f(*args)``
+    reads). ``wait(name)`` blocks until that function is compiled, so the main thread never
+    compiles it a second time; a compile error is raised there. Disabled, ``wait`` is a no-op
+    and each step compiles when first called, as before.
+    """
+
+    def __init__(self, enabled: bool):
+        self._pool = concurrent.futures.ThreadPoolExecutor(1) if enabled else None
+        self._jobs: dict[str, concurrent.futures.Future] = {}
+
+    def submit(self, name: str, fn, make_args) -> None:
+        """Compile jitted ``fn`` for the arguments ``make_args()`` returns (built in the thread,
+        shaped exactly as the later call's)."""
+        if self._pool is not None:
+            self._jobs[name] = self._pool.submit(lambda: fn.lower(*make_args()).compile())
+
+    def wait(self, name: str) -> None:
+        job = self._jobs.pop(name, None)
+        if job is not None:
+            job.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
-        progress: bool = True) -> dict:
-    """Run the requested stages in ``run_dir``; returns the results dict."""
+        progress: bool = True, precompile: bool | None = None) -> dict:
+    """Run the requested stages in ``run_dir``; returns the results dict.
+
+    With ``precompile`` the BC step, the GRPO step and the evaluation rollouts compile in a
+    background thread while earlier stages run (see ``Precompiler``); results are the same.
+    ``None`` means on for an accelerator and off on a CPU backend, where the compiler and
+    the computation compete for the same cores.
+    """
+    if precompile is None:
+        precompile = jax.default_backend() != "cpu"
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {unknown}; expected a subset of {STAGES}")
@@ -131,14 +171,59 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     env_cfg = config.env
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
     val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
-    quick_eval = lambda params: summarize(jax.device_get(
-        trainer.evaluate_rollout(params, val_small, k_eval)[0]))
-
-    # ---- stage: frozen image–text encoder ψ_I, ψ_T
     cam = env_cfg.camera
     clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
                                language.default_vocabulary().size, (cam.height, cam.width),
                                env_cfg.task.max_tokens)
+    params0 = trainer.init_params(k_init)
+    pre = Precompiler(precompile)
+    try:
+        _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, val_small,
+                         (k_bc, k_grpo, k_eval))
+        return _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre,
+                           val_small, clip_like, params0, (k_clip, k_bc, k_grpo, k_eval))
+    finally:
+        pre.close()
+
+
+def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, clip_like,
+                     val_small, keys) -> None:
+    """Queue, in the order the stages need them, the steps the run will call."""
+    k_bc, k_grpo, k_eval = keys
+    unfinished = lambda s, total: s in stages and (ckpts[s].latest_step() or 0) < total
+    if unfinished("bc", config.bc.steps):
+        pre.submit("bc", trainer.bc_step,
+                   lambda: (trainer.bc_init(params0, k_bc), jax.random.fold_in(k_bc, 0)))
+    if unfinished("bc", config.bc.steps) or unfinished("grpo", config.grpo.iterations):
+        pre.submit("quick_eval", trainer.evaluate_rollout, lambda: (params0, val_small, k_eval))
+    if unfinished("grpo", config.grpo.iterations):
+        pre.submit("grpo", trainer.grpo_step,
+                   lambda: (trainer.grpo_init(params0, clip_like, k_grpo),
+                            jax.random.fold_in(k_grpo, 0)))
+    if "eval" in stages and config.eval.splits:
+        split = config.eval.splits[0]
+        eval_args = lambda: (tasks.make_split(split, config.eval.episodes, config.env),
+                             jax.random.fold_in(k_eval, tasks.SPLITS.index(split)))
+        pre.submit("eval", trainer.evaluate_rollout, lambda: (params0, *eval_args()))
+        pre.submit("baselines", trainer.evaluate_baselines, eval_args)
+
+
+def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, val_small,
+                clip_like, params0, keys) -> dict:
+    k_clip, k_bc, k_grpo, k_eval = keys
+    env_cfg = config.env
+
+    clock = {"start": time.time()}
+
+    def lap(stage):  # wall time of each stage, compilation the thread did not hide included
+        now = time.time()
+        clock[stage], clock["start"] = now - clock["start"], now
+
+    def quick_eval(params):
+        pre.wait("quick_eval")
+        return summarize(jax.device_get(trainer.evaluate_rollout(params, val_small, k_eval)[0]))
+
+    # ---- stage: frozen image–text encoder ψ_I, ψ_T
     if ckpts["clip"].latest_step() is not None:
         clip_params, _ = ckpts["clip"].restore(clip_like)
     elif "clip" in stages or "grpo" in stages:
@@ -155,19 +240,21 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         ckpts["clip"].save(config.clip.steps, clip_params)
     else:
         clip_params = clip_like
+    lap("clip")
 
     # ---- stage 1: behaviour cloning
-    params0 = trainer.init_params(k_init)
     bc_state = trainer.bc_init(params0, k_bc)
     if ckpts["bc"].latest_step() is not None:
         bc_state, _ = ckpts["bc"].restore(bc_state)
         logger.truncate("bc", int(bc_state.step))
     if "bc" in stages:
+        pre.wait("bc")
         bc_state = _loop("bc", trainer.bc_step, bc_state, k_bc, config.bc.steps, ckpts["bc"],
                          logger, config, ("bc/loss", "bc/accuracy", "eval/sr"),
                          eval_fn=lambda s: {"eval/sr": quick_eval(s.params)["sr"]},
                          progress=progress)
     bc_params = bc_state.params
+    lap("bc")
 
     # ---- stage 2: GRPO
     grpo_state = trainer.grpo_init(bc_params, clip_params, k_grpo)
@@ -175,18 +262,26 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         grpo_state, _ = ckpts["grpo"].restore(grpo_state)
         logger.truncate("grpo", int(grpo_state.step) // _updates_per_iter(config))
     if "grpo" in stages:
+        pre.wait("grpo")
         grpo_state = _grpo_loop(trainer, grpo_state, k_grpo, ckpts["grpo"], logger, config,
                                 quick_eval, progress)
     params = grpo_state.params
+    lap("grpo")
 
     results = {}
     if "eval" in stages:
+        pre.wait("eval")
+        pre.wait("baselines")
         results, rollouts = evaluate_all(trainer, config, params, bc_params, k_eval, progress)
         with open(os.path.join(run_dir, "results.json"), "w") as f:
             json.dump(results, f, indent=2)
         with open(os.path.join(run_dir, "results.md"), "w") as f:
             f.write(results_markdown(results, config))
         make_plots(config, logger, run_dir, *_plot_source(rollouts))
+    lap("eval")
+    times = {f"time/{k}_s": round(v, 1) for k, v in clock.items() if k != "start"}
+    logger.log("time", 0, times)
+    print("stage wall times: " + ", ".join(f"{k[5:-2]} {v:.0f} s" for k, v in times.items()))
     logger.close()
     for c in ckpts.values():
         c.close()

@@ -50,7 +50,10 @@ def config():
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, config):
     run_dir = str(tmp_path_factory.mktemp("full"))
-    results = run(config, run_dir, progress=False)
+    # Background compilation on (its default is off on a CPU backend): the BC and GRPO steps
+    # and the evaluation rollouts compile in a thread; the resumed run below compiles them
+    # in the main thread, and both must end with the same results.
+    results = run(config, run_dir, progress=False, precompile=True)
     return run_dir, results
 
 
@@ -81,6 +84,8 @@ def test_smoke_run_writes_every_output(full_run):
     for key in ("reward/progress", "reward/goal", "reward/semantic", "reward/path", "grpo/kl",
                 "train/return", "eval/sr"):
         assert key in grpo[-1], key
+    (times,) = [r for r in recs if r["stage"] == "time"]  # stage wall times, one record
+    assert all(times[f"time/{s}_s"] > 0.0 for s in ("clip", "bc", "grpo", "eval"))
     with open(os.path.join(run_dir, "config.json")) as f:
         assert json.load(f)["bc"]["steps"] == 4
 
@@ -100,7 +105,7 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
     (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
         run(config, str(run_dir), progress=False)
-    resumed = run(config, str(run_dir), resume=True, progress=False)
+    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False)
     assert resumed == results
     with open(run_dir / "metrics.jsonl") as f:
         stages = [json.loads(line)["stage"] for line in f]

@@ -105,32 +105,42 @@ class S2DNet(nn.Module):
         return self.text(tokens, mask.astype(bool))
 
     def step(self, carry: PolicyCarry, obs: Observation):
+        # Named scopes label each part's kernels in profiles (experiments/profile.py).
         c, cam = self.model_cfg, self.env_cfg.camera
         e_bar = carry.instr_emb
-        f_base = self.vision(obs.rgb)
+        with jax.named_scope("vision"):
+            f_base = self.vision(obs.rgb)
         k = obs.proposals.box.shape[0]
-        boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
-        phi, phi_ok = spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens,
-                                             cam.pitch_deg)
-        f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
-                                    obs.proposals.valid.astype(bool))
-        graph, f_idx, f_new = topo.update_graph(
-            carry.graph, obs.pose_est, obs.depth, spacing=c.node_spacing,
-            bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=cam.fov_deg,
-            pitch_deg=cam.pitch_deg, d_sens=cam.d_sens)
-        h_t = self.topology(f_hat, graph, obs.pose_est)
-        node_e = self.node_proj(h_t)
-        graph = topo.write_embeddings(graph, node_e, node_e[None] + self.frontier_bias,
-                                      f_idx, f_new)
-        h_tilde, m_t, alpha, key_idx, key_valid, prompt = self.dta(
-            h_t, e_bar, carry.hist, obs.pose_est, carry.t)
-        ring, stagnant = loc_lib.stagnation_update(carry.loc_ring, carry.t,
-                                                   jnp.sum(graph.explored).astype(jnp.int32))
-        e_loc, loc_active, loc_target = self.loc(graph, e_bar, obs.pose_est, stagnant)
-        logits = self.decoder(h_tilde, h_t, m_t, e_loc, carry.instr_tok, carry.instr_mask)
+        with jax.named_scope("spatial_encoding"):
+            boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
+            phi, phi_ok = spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens,
+                                                 cam.pitch_deg)
+        with jax.named_scope("grounding"):
+            f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
+                                        obs.proposals.valid.astype(bool))
+        with jax.named_scope("graph_update"):
+            graph, f_idx, f_new = topo.update_graph(
+                carry.graph, obs.pose_est, obs.depth, spacing=c.node_spacing,
+                bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=cam.fov_deg,
+                pitch_deg=cam.pitch_deg, d_sens=cam.d_sens)
+        with jax.named_scope("topology"):
+            h_t = self.topology(f_hat, graph, obs.pose_est)
+            node_e = self.node_proj(h_t)
+            graph = topo.write_embeddings(graph, node_e, node_e[None] + self.frontier_bias,
+                                          f_idx, f_new)
+        with jax.named_scope("dta"):
+            h_tilde, m_t, alpha, key_idx, key_valid, prompt = self.dta(
+                h_t, e_bar, carry.hist, obs.pose_est, carry.t)
+        with jax.named_scope("loc"):
+            ring, stagnant = loc_lib.stagnation_update(carry.loc_ring, carry.t,
+                                                       jnp.sum(graph.explored).astype(jnp.int32))
+            e_loc, loc_active, loc_target = self.loc(graph, e_bar, obs.pose_est, stagnant)
+        with jax.named_scope("decoder"):
+            logits = self.decoder(h_tilde, h_t, m_t, e_loc, carry.instr_tok, carry.instr_mask)
         g = obs.grounding
-        hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
-                                    g.color, phi[k:], phi_ok[k:], g.valid.astype(bool))
+        with jax.named_scope("history_push"):
+            hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
+                                        g.color, phi[k:], phi_ok[k:], g.valid.astype(bool))
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
         aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid, "eta": eta,
                "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,

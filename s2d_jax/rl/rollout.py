@@ -69,11 +69,14 @@ def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
 
     def body(carry, key_t):
         agent_carry, hook_carry, state = carry
-        agent_carry, act = agent.act(agent_carry, state, key_t)
-        next_state = step_fn(state, act.action)
+        with jax.named_scope("agent"):  # scopes label the kernels in profiles
+            agent_carry, act = agent.act(agent_carry, state, key_t)
+        with jax.named_scope("env_step"):
+            next_state = step_fn(state, act.action)
         extras = {}
         if step_hook is not None:
-            hook_carry, extras = step_hook(hook_carry, state, act, next_state)
+            with jax.named_scope("reward"):
+                hook_carry, extras = step_hook(hook_carry, state, act, next_state)
         tr = Transition(obs=state.obs, action=act.action, label=act.label, logits=act.logits,
                         mask=state.done < 0.5, env_reward=next_state.reward,
                         pose=next_state.info["pose"], dist=next_state.info["dist"],

@@ -287,6 +287,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                                   gm(ref_logits), adv[idx], gm(tr.mask), g_cfg.clip_eps,
                                   g_cfg.beta)
 
+        @jax.named_scope("update")  # labels the update's kernels in profiles
         def update(state, idx):
             (loss, mets), grads = jax.value_and_grad(mb_loss, has_aux=True)(state.params, idx)
             state, ok = guarded_update(grpo_opt, state, loss, grads)
