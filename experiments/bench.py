@@ -117,10 +117,16 @@ def bench_policy(cfg, b, steps, repeats, profile: str | None = None):
     carry = jax.jit(jax.vmap(policy.initial_carry, in_axes=(None, 0)))(params, state.obs)
     step = jax.vmap(policy.step, in_axes=(None, 0, 0))
 
+    def vary(x, i):  # scale every float field a little: each step sees a new view
+        return x * (1.0 + 1e-3 * i).astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
     @jax.jit
     def run(params, carry, obs):
         def body(c, i):
-            o = obs.replace(pose_est=obs.pose_est + i, step=obs.step + i.astype(jnp.int32))
+            # Without a per-step change XLA hoists the view's work (the CNN, the depth sort
+            # of the spatial encoding) out of the loop and the figure would not pay for it.
+            o = jax.tree.map(lambda x: vary(x, i), obs)
+            o = o.replace(pose_est=o.pose_est + i, step=obs.step + i.astype(jnp.int32))
             c, logits, _ = step(params, c, o)
             return c, logits.sum()
         return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.float32))[1]

@@ -107,6 +107,24 @@ def test_batch_matches_numpy_median():
         np.testing.assert_allclose(single, p[i], atol=1e-6)
 
 
+@pytest.mark.parametrize("decimals", [3, 0])  # 0: many equal depths (ties at the median)
+def test_box_median_equals_numpy_with_ties_and_even_counts(decimals):
+    from s2d_jax.models.grounding import _box_median_depth
+
+    rng = np.random.RandomState(1)
+    depth = np.round(rng.uniform(-5, 130, (32, 32)), decimals).astype(np.float32)
+    depth[rng.rand(32, 32) < 0.3] = 0.0  # no return; negatives and >= D_SENS are invalid too
+    u0, v0 = rng.randint(0, 32, 40), rng.randint(0, 32, 40)
+    boxes = np.stack([u0, v0, np.minimum(32, u0 + rng.randint(0, 20, 40)),
+                      np.minimum(32, v0 + rng.randint(0, 20, 40))], 1)
+    med, n = _box_median_depth(jnp.asarray(boxes), jnp.asarray(depth), D_SENS)
+    for i, (a, b, c, d) in enumerate(boxes):
+        vals = depth[b:d, a:c]
+        vals = vals[(vals > 0) & (vals < D_SENS)]
+        assert int(n[i]) == vals.size
+        assert float(med[i]) == (float(np.median(vals)) if vals.size else 0.0)  # exact
+
+
 # ----------------------------------------------------------------------------- module
 
 D, K, DO = 16, 3, 6
