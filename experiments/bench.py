@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 
 import jax
@@ -235,6 +236,9 @@ def main(argv=None):
     p.add_argument("--devices", type=int, default=None,
                    help="shard the GRPO step over this many devices (data parallel)")
     args = p.parse_args(argv)
+    if args.profile:  # before the backend starts: per-kernel events, see experiments/profile.py
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + " --xla_gpu_enable_command_buffer=")
     which = tuple(w for w in args.only.split(",") if w)
     bad = [w for w in which if w not in ALL]
     if bad:

@@ -8,7 +8,10 @@ agent / env / reward, the update). The trace itself stays in DIR for TensorBoard
 Perfetto; the breakdown is returned and written as ``DIR/<name>_breakdown.json``.
 
 Kernels XLA fuses across scopes are charged to the scope of the fusion's root
-instruction, so the split is indicative at fusion boundaries.
+instruction, so the split is indicative at fusion boundaries. On a GPU, XLA replays runs of
+kernels as command buffers (CUDA graphs) that appear as one ``command_buffer_N`` event
+without a name stack (charged to "other"); ``bench.py --profile`` therefore switches them
+off (``--xla_gpu_enable_command_buffer=``), which also applies to the figures it times.
 """
 
 from __future__ import annotations

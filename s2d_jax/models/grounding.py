@@ -33,45 +33,30 @@ def _box_median_depth(boxes: jax.Array, depth: jax.Array, d_sens: float):
     """Median of the valid depths (0 < d < d_sens) inside each box.
 
     boxes [B, 4] (u0, v0, u1, v1); depth [H, W]. Returns (median [B], count [B]).
-    Exact (numpy convention: mean of the two middle values for an even count), without a
-    sort: positive float32 values order as their bit patterns do, so the value of rank
-    r = ⌊(n−1)/2⌋ is found by bisection over the int32 bits, 31 rounds of one masked count
-    over the image per box (each a fused pass that reads the depth once); the value of rank
-    ⌊n/2⌋ is the same one when enough pixels tie at it, else the smallest value above it.
-    A per-frame sort of H·W (value, pixel) pairs plus a [B, H·W] prefix count did the same
-    and dominated the policy step (on a CPU, 67 % of its time at 64×64).
+    Exact (numpy convention: mean of the two middle values for an even count). The
+    image is sorted once and shared by all boxes: in sorted order each box keeps the
+    pixels it covers, and the ranks ⌊(n−1)/2⌋ and ⌊n/2⌋ are read off a prefix count.
+    A sort-free bisection over the float32 bit patterns (31 masked counts per box) is exact
+    too, but ran the policy step at 471 k against 772 k steps/s with this sort on an H200
+    (batch 16,384, 64×64, H 32): XLA's batched sort is the faster kernel on a GPU.
     """
     hh, ww = depth.shape
     flat = depth.reshape(-1).astype(jnp.float32)
     ok = (flat > 0.0) & (flat < d_sens)
-    big = jnp.int32(2**31 - 1)  # above every valid value's bits: never counted
-    bits = jnp.where(ok, jax.lax.bitcast_convert_type(flat, jnp.int32), big)
-    pix = jnp.arange(hh * ww, dtype=jnp.int32)
+    key, pix = jax.lax.sort((jnp.where(ok, flat, jnp.inf), jnp.arange(hh * ww, dtype=jnp.int32)),
+                            num_keys=1)
     us, vs = (pix % ww)[None, :], (pix // ww)[None, :]
     b = boxes.astype(jnp.float32)
-
-    def count_le(x):  # [B] number of valid in-box pixels whose bits are <= x [B]
-        inbox = (us >= b[:, 0:1]) & (us < b[:, 2:3]) & (vs >= b[:, 1:2]) & (vs < b[:, 3:4])
-        return jnp.sum(inbox & (bits[None, :] <= x[:, None]), axis=1)
-
-    zeros = jnp.zeros(b.shape[0], jnp.int32)
-    n = count_le(zeros + (big - 1))
-    r_lo, r_hi = (n - 1) // 2, n // 2
-
-    def bisect(_, lo_hi):  # invariant: the rank-r_lo bits lie in [lo, hi]
-        lo, hi = lo_hi
-        mid = lo + (hi - lo) // 2
-        enough = count_le(mid) > r_lo
-        return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
-
-    top = zeros + jax.lax.bitcast_convert_type(jnp.float32(d_sens), jnp.int32)
-    lo, _ = jax.lax.fori_loop(0, 31, bisect, (zeros, top))  # 2^31 > every valid bit pattern
-    v_lo = jax.lax.bitcast_convert_type(lo, jnp.float32)
-    inbox = (us >= b[:, 0:1]) & (us < b[:, 2:3]) & (vs >= b[:, 1:2]) & (vs < b[:, 3:4])
-    above = jnp.min(jnp.where(inbox & (bits[None, :] > lo[:, None]) & (bits[None, :] < big),
-                              flat[None, :], jnp.inf), axis=1)
-    v_hi = jnp.where(count_le(lo) > r_hi, v_lo, above)
-    return jnp.where(n > 0, 0.5 * (v_lo + v_hi), 0.0), n
+    inbox = ((us >= b[:, 0:1]) & (us < b[:, 2:3]) & (vs >= b[:, 1:2]) & (vs < b[:, 3:4])
+             & jnp.isfinite(key)[None, :])
+    cum = jnp.cumsum(inbox.astype(jnp.int32), axis=1)  # [B, P]
+    n = cum[:, -1]
+    # Position of the r-th (0-based) kept pixel = number of prefixes holding <= r of them.
+    j_lo = jnp.sum(cum <= ((n - 1) // 2)[:, None], axis=1)
+    j_hi = jnp.sum(cum <= (n // 2)[:, None], axis=1)
+    last = hh * ww - 1
+    med = 0.5 * (key[jnp.minimum(j_lo, last)] + key[jnp.minimum(j_hi, last)])
+    return jnp.where(n > 0, med, 0.0), n
 
 
 def spatial_encoding_batch(boxes: jax.Array, depth: jax.Array, fov_deg: float, d_sens: float,
