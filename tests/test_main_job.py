@@ -110,3 +110,31 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
     with open(run_dir / "metrics.jsonl") as f:
         stages = [json.loads(line)["stage"] for line in f]
     assert stages.count("grpo") == config.grpo.iterations  # GRPO replayed once, BC not at all
+
+
+def test_precompiler_compiles_ahead_and_reraises_in_the_caller(caplog):
+    import jax
+    import jax.numpy as jnp
+
+    from s2d_jax.experiment import Precompiler
+
+    f = jax.jit(lambda x: jnp.tanh(x) * 3.0 - 1.0)
+    bad = jax.jit(lambda x: x @ x)
+    pre = Precompiler(True)
+    pre.submit("f", f, lambda: (jnp.ones(5),))
+    pre.submit("bad", bad, lambda: (jnp.ones((2, 3)),))  # [2, 3] @ [2, 3]: shapes mismatch
+    pre.wait("f")
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        f(jnp.ones(5)).block_until_ready()  # compiled in the thread: this call reuses it
+        g = jax.jit(lambda x: x + 2.0)
+        g(jnp.ones(5)).block_until_ready()  # a control that does compile
+    compiled = [r.getMessage() for r in caplog.records if "Finished XLA compilation" in
+                r.getMessage()]
+    assert len(compiled) == 1 and "<lambda>" in compiled[0], compiled
+    with pytest.raises(TypeError, match="dot_general"):
+        pre.wait("bad")
+    pre.wait("bad")  # already collected: a no-op
+    pre.close()
+    off = Precompiler(False)
+    off.submit("f", f, lambda: pytest.fail("a disabled precompiler builds no arguments"))
+    off.wait("f")

@@ -153,12 +153,20 @@ def test_stored_replay_matches_the_recurrent_one_at_rollout_params(base):
     step; with the rollout's parameters it reproduces the recurrent logits at every step."""
     from s2d_jax.rl import bc
 
-    policy, params, obs, (carry0, carries, logits, _), rollout = base
+    policy, params, obs, (carry0, carries, logits, aux), rollout = base
     before = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b[:-1]]),
                                     carry0, carries)  # carry before step t, [T, ...]
     batch1 = lambda tree: jax.tree_util.tree_map(lambda x: x[:, None], tree)  # [T, 1, ...]
     stored = _jit(lambda p: bc.stored_logits(policy, p, batch1(before), batch1(obs))[:, 0])
     np.testing.assert_allclose(stored(params), logits, atol=1e-4)
+    # The rollout's φ (aux) in place of the recomputed one: the same logits, and the view's
+    # geometry really is what the step computed (boxes with depth are valid, φ bounded).
+    view = batch1((aux["phi"], aux["phi_ok"]))
+    cached = _jit(lambda p: bc.stored_logits(policy, p, batch1(before), batch1(obs), view))
+    np.testing.assert_allclose(cached(params)[:, 0], stored(params), atol=1e-6)
+    assert aux["phi"].shape[-1] == 5 and np.asarray(aux["phi_ok"]).any()
+    replayed = _jit(lambda p: bc.replay_logits(policy, p, batch1(obs), view)[:, 0])
+    np.testing.assert_allclose(replayed(params), logits, atol=1e-4)  # recurrent, cached φ
     # Other parameters: step 0 (empty history and graph) still agrees; later steps read the
     # history the rollout's parameters wrote, which the recurrent replay recomputes.
     other = jax.tree_util.tree_map(lambda x: x * 1.5, params)

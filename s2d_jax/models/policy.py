@@ -104,21 +104,20 @@ class S2DNet(nn.Module):
         """tokens [N], mask [N] -> (H_tok [N, d], ē [d])."""
         return self.text(tokens, mask.astype(bool))
 
-    def step(self, carry: PolicyCarry, obs: Observation):
+    def step(self, carry: PolicyCarry, obs: Observation, view=None):
         # Named scopes label each part's kernels in profiles (experiments/profile.py).
-        c, cam = self.model_cfg, self.env_cfg.camera
+        c = self.model_cfg
         e_bar = carry.instr_emb
         with jax.named_scope("vision"):
             f_base = self.vision(obs.rgb)
         k = obs.proposals.box.shape[0]
         with jax.named_scope("spatial_encoding"):
-            boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
-            phi, phi_ok = spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens,
-                                                 cam.pitch_deg)
+            phi, phi_ok = view_geometry(self.env_cfg, obs) if view is None else view
         with jax.named_scope("grounding"):
             f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
                                         obs.proposals.valid.astype(bool))
         with jax.named_scope("graph_update"):
+            cam = self.env_cfg.camera
             graph, f_idx, f_new = topo.update_graph(
                 carry.graph, obs.pose_est, obs.depth, spacing=c.node_spacing,
                 bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=cam.fov_deg,
@@ -144,13 +143,23 @@ class S2DNet(nn.Module):
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
         aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid, "eta": eta,
                "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,
-               "prompt": prompt, "num_nodes": graph.count}
+               "prompt": prompt, "num_nodes": graph.count, "phi": phi, "phi_ok": phi_ok}
         return carry, logits, aux
 
     def init_all(self, obs: Observation):
         tok, e_bar = self.encode_instruction(obs.tokens, obs.token_mask)
         carry = empty_carry(self.model_cfg, obs, tok, e_bar)
         return self.step(carry, obs)
+
+
+def view_geometry(env_cfg: EnvConfig, obs: Observation):
+    """φ of this view's boxes, proposals then grounding outputs: (p [K+M, 5], valid [K+M]).
+
+    Parameter-free (boxes and depth only), so a replay can take it from the rollout's
+    ``aux["phi"], aux["phi_ok"]`` instead of recomputing the per-view depth sort."""
+    cam = env_cfg.camera
+    boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
+    return spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens, cam.pitch_deg)
 
 
 def empty_carry(c: ModelConfig, obs: Observation, instr_tok, instr_emb) -> PolicyCarry:
@@ -200,10 +209,13 @@ class S2DPolicy:
                                     method=S2DNet.encode_instruction)
         return empty_carry(self.model_cfg, obs, tok, e_bar)
 
-    def step(self, params, carry: PolicyCarry, obs: Observation):
-        """-> (carry, logits [A] float32, aux dict)."""
+    def step(self, params, carry: PolicyCarry, obs: Observation, view=None):
+        """-> (carry, logits [A] float32, aux dict).
+
+        ``view``: optional ``(aux["phi"], aux["phi_ok"])`` of an earlier step on the same
+        ``obs`` (``view_geometry``); the result is the same, without recomputing them."""
         chex.assert_rank(obs.rgb, 3)
-        return self.net.apply({"params": params}, carry, obs, method=S2DNet.step)
+        return self.net.apply({"params": params}, carry, obs, view, method=S2DNet.step)
 
 
 def make_policy(model_cfg: ModelConfig, env_cfg: EnvConfig) -> S2DPolicy:

@@ -277,11 +277,13 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
         def mb_loss(params, idx):
             obs = jax.tree.map(lambda x: select(x, idx), tr.obs)
+            # φ is parameter-free: every pass reuses the rollout's instead of re-sorting depth
+            view = (select(tr.aux["phi"], idx), select(tr.aux["phi_ok"], idx))
             if g_cfg.replay == "stored":
                 carries = jax.tree.map(lambda x: select(x, idx), tr.aux["carry"])
-                logits = bc.stored_logits(policy, params, carries, obs)
+                logits = bc.stored_logits(policy, params, carries, obs, view)
             else:
-                logits = bc.replay_logits(policy, params, obs)
+                logits = bc.replay_logits(policy, params, obs, view)
             gm = lambda x: to_groups(select(x, idx), mb_g)
             return grpo.grpo_loss(to_groups(logits, mb_g), gm(tr.action), gm(logp_old),
                                   gm(ref_logits), adv[idx], gm(tr.mask), g_cfg.clip_eps,
