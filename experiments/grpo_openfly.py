@@ -15,8 +15,9 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (about 9 minutes)",
-             "full": "one H100 (8 min 42 s measured on an H100 80GB HBM3)",
+SIZED_FOR = {"quick": "a 2-core CPU (about 7 minutes)",
+             "full": "one GPU (5 min 24 s measured on an H200; 8 min 42 s on an H100 "
+                     "before background compilation)",
              "smoke": "the tests"}
 
 

@@ -295,7 +295,7 @@ AERIALVLN_ENV = EnvConfig(
 )
 
 _PRESETS: dict[str, TrainConfig] = {
-    # 2-core CPU, about 9 minutes: 32x32 views, d_h 64, BC 700 x 8 expert episodes.
+    # 2-core CPU, 7 min 11 s measured: 32x32 views, d_h 64, BC 700 x 8 expert episodes.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
         bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40),
