@@ -14,6 +14,7 @@ events), ``ckpt/<stage>/`` (orbax), ``results.json``, ``results.md``,
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import json
 import os
 import time
@@ -191,19 +192,25 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
     """Queue, in the order the stages need them, the steps the run will call."""
     k_bc, k_grpo, k_eval = keys
     unfinished = lambda s, total: s in stages and (ckpts[s].latest_step() or 0) < total
-    if unfinished("bc", config.bc.steps):
+    bc_left, grpo_left = unfinished("bc", config.bc.steps), unfinished("grpo",
+                                                                       config.grpo.iterations)
+    if bc_left:
         pre.submit("bc", trainer.bc_step,
                    lambda: (trainer.bc_init(params0, k_bc), jax.random.fold_in(k_bc, 0)))
-    if unfinished("bc", config.bc.steps) or unfinished("grpo", config.grpo.iterations):
+    if bc_left or grpo_left:
         pre.submit("quick_eval", trainer.evaluate_rollout, lambda: (params0, val_small, k_eval))
-    if unfinished("grpo", config.grpo.iterations):
+    if grpo_left:
         pre.submit("grpo", trainer.grpo_step,
                    lambda: (trainer.grpo_init(params0, clip_like, k_grpo),
                             jax.random.fold_in(k_grpo, 0)))
     if "eval" in stages and config.eval.splits:
         split = config.eval.splits[0]
-        eval_args = lambda: (tasks.make_split(split, config.eval.episodes, config.env),
-                             jax.random.fold_in(k_eval, tasks.SPLITS.index(split)))
+
+        @functools.cache  # the episodes are built once, for both evaluation programs
+        def eval_args():
+            return (tasks.make_split(split, config.eval.episodes, config.env),
+                    jax.random.fold_in(k_eval, tasks.SPLITS.index(split)))
+
         pre.submit("eval", trainer.evaluate_rollout, lambda: (params0, *eval_args()))
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
 
