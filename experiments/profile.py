@@ -63,12 +63,13 @@ def _device_events(xplane_path: str):
 
 
 def profile_breakdown(name: str, fn, make_args, out_dir: str, runs: int = 1,
-                      top: int = 15) -> dict:
+                      top: int = 30) -> dict:
     """Trace ``runs`` calls of jitted ``fn(*make_args())`` and summarise.
 
     ``fn`` should already be compiled and warm (bench timed it); ``make_args`` returns
     fresh arguments per call, so ``fn`` may donate them. Returns ``{"device_ms": total per
-    call, "scopes": {scope: ms per call}, "top_kernels": [...]}``.
+    call, "scopes": {scope: ms per call}, "phases": {...}, "scopes_by_phase": {phase:
+    {scope: ms}}, "top_kernels": [...]}``.
     """
     names = op_names(fn.lower(*make_args()).compile().as_text())
     trace_dir = os.path.join(out_dir, name)
@@ -84,9 +85,12 @@ def profile_breakdown(name: str, fn, make_args, out_dir: str, runs: int = 1,
     by_phase: dict[str, float] = collections.defaultdict(float)
     by_op: dict[str, float] = collections.defaultdict(float)
     count: dict[str, int] = collections.defaultdict(int)
+    cross: dict = collections.defaultdict(lambda: collections.defaultdict(float))
     for op, ns in _device_events(paths[-1]):
-        by_scope[scope_of(names.get(op, ""))] += ns
-        by_phase[scope_of(names.get(op, ""), PHASES)] += ns
+        scope, phase = scope_of(names.get(op, "")), scope_of(names.get(op, ""), PHASES)
+        by_scope[scope] += ns
+        by_phase[phase] += ns
+        cross[phase][scope] += ns
         by_op[op] += ns
         count[op] += 1
     total = sum(by_scope.values())
@@ -96,6 +100,9 @@ def profile_breakdown(name: str, fn, make_args, out_dir: str, runs: int = 1,
         "kernels_per_call": round(sum(count.values()) / runs),
         "scopes": {s: ms(v) for s, v in sorted(by_scope.items(), key=lambda kv: -kv[1])},
         "phases": {s: ms(v) for s, v in sorted(by_phase.items(), key=lambda kv: -kv[1])},
+        # the policy's parts within each phase (rollout agent vs update, say)
+        "scopes_by_phase": {p: {s: ms(v) for s, v in sorted(d.items(), key=lambda kv: -kv[1])}
+                            for p, d in cross.items()},
         "top_kernels": [
             {"hlo_op": op, "ms": ms(ns), "launches": count[op] // runs,
              "scope": scope_of(names.get(op, "")), "op_name": names.get(op, "")[-160:]}

@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from experiments.profile import PHASES, op_names, profile_breakdown, scope_of
 
@@ -46,3 +47,6 @@ def test_breakdown_charges_device_time_to_the_named_scopes(tmp_path):
     assert {"vision", "decoder"} <= set(out["scopes"])
     assert abs(sum(out["scopes"].values()) - out["device_ms"]) < 1e-2 + 1e-3 * out["device_ms"]
     assert out["top_kernels"][0]["scope"] in ("vision", "decoder", "other")
+    # no training phase is named here: every scope lands under phase "other"
+    assert set(out["scopes_by_phase"]) == {"other"}
+    assert out["scopes_by_phase"]["other"] == pytest.approx(out["scopes"], abs=1e-3)

@@ -35,27 +35,45 @@ def _box_median_depth(boxes: jax.Array, depth: jax.Array, d_sens: float):
     boxes [B, 4] (u0, v0, u1, v1); depth [H, W]. Returns (median [B], count [B]).
     Exact (numpy convention: mean of the two middle values for an even count). The
     image is sorted once and shared by all boxes: in sorted order each box keeps the
-    pixels it covers, and the ranks ⌊(n−1)/2⌋ and ⌊n/2⌋ are read off a prefix count.
+    pixels it covers, and the values of ranks ⌊(n−1)/2⌋ and ⌊n/2⌋ among them are read
+    off two-level counts: the sorted pixels are cut into ~√P blocks, a box's count per
+    block (one fused reduction) locates the block holding a rank, and a prefix count
+    inside that block alone gives its position. A prefix count over all P sorted pixels
+    per box ([B, P] cumsum) cost as much as the sort on an H100.
     A sort-free bisection over the float32 bit patterns (31 masked counts per box) is exact
     too, but ran the policy step at 471 k against 772 k steps/s with this sort on an H200
     (batch 16,384, 64×64, H 32): XLA's batched sort is the faster kernel on a GPU.
     """
     hh, ww = depth.shape
+    p = hh * ww
     flat = depth.reshape(-1).astype(jnp.float32)
     ok = (flat > 0.0) & (flat < d_sens)
-    key, pix = jax.lax.sort((jnp.where(ok, flat, jnp.inf), jnp.arange(hh * ww, dtype=jnp.int32)),
+    key, pix = jax.lax.sort((jnp.where(ok, flat, jnp.inf), jnp.arange(p, dtype=jnp.int32)),
                             num_keys=1)
-    us, vs = (pix % ww)[None, :], (pix // ww)[None, :]
+    bs = math.isqrt(p - 1) + 1  # block size; nb blocks, the last padded with kept=False
+    nb = -(-p // bs)
+    key = jnp.pad(key, (0, nb * bs - p), constant_values=jnp.inf).reshape(nb, bs)
+    pix = jnp.pad(pix, (0, nb * bs - p)).reshape(nb, bs)
     b = boxes.astype(jnp.float32)
-    inbox = ((us >= b[:, 0:1]) & (us < b[:, 2:3]) & (vs >= b[:, 1:2]) & (vs < b[:, 3:4])
-             & jnp.isfinite(key)[None, :])
-    cum = jnp.cumsum(inbox.astype(jnp.int32), axis=1)  # [B, P]
+
+    def kept(pix_, key_, bb):  # is a sorted pixel a valid depth inside box bb?
+        u, v = pix_ % ww, pix_ // ww
+        return ((u >= bb[..., 0]) & (u < bb[..., 2]) & (v >= bb[..., 1]) & (v < bb[..., 3])
+                & jnp.isfinite(key_))
+
+    cnt = jnp.sum(kept(pix[None], key[None], b[:, None, None, :]), axis=-1, dtype=jnp.int32)
+    cum = jnp.cumsum(cnt, axis=1)  # [B, nb] kept pixels up to the end of each block
     n = cum[:, -1]
-    # Position of the r-th (0-based) kept pixel = number of prefixes holding <= r of them.
-    j_lo = jnp.sum(cum <= ((n - 1) // 2)[:, None], axis=1)
-    j_hi = jnp.sum(cum <= (n // 2)[:, None], axis=1)
-    last = hh * ww - 1
-    med = 0.5 * (key[jnp.minimum(j_lo, last)] + key[jnp.minimum(j_hi, last)])
+
+    def value_at(r):  # [B] 0-based rank among a box's kept pixels -> its depth
+        q = jnp.minimum(jnp.sum(cum <= r[:, None], axis=1), nb - 1)  # block holding rank r
+        before = jnp.take_along_axis(cum - cnt, q[:, None], axis=1)[:, 0]
+        key_q, pix_q = key[q], pix[q]  # [B, bs]
+        cum_q = jnp.cumsum(kept(pix_q, key_q, b[:, None, :]).astype(jnp.int32), axis=1)
+        j = jnp.minimum(jnp.sum(cum_q <= (r - before)[:, None], axis=1), bs - 1)
+        return jnp.take_along_axis(key_q, j[:, None], axis=1)[:, 0]
+
+    med = 0.5 * (value_at((n - 1) // 2) + value_at(n // 2))
     return jnp.where(n > 0, med, 0.0), n
 
 
