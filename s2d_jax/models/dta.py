@@ -25,7 +25,7 @@ import numpy as np
 from flax import struct
 
 from s2d_jax.envs.semantics import CATEGORIES, COLORS
-from s2d_jax.models.encoders import OneHotEmbed, TransformerLayer, masked_mean, masked_softmax
+from s2d_jax.models.encoders import TransformerLayer, masked_mean, masked_softmax
 from s2d_jax.models.topology import relative_body
 
 # ----------------------------------------------------------------------------- prompt vocabulary
@@ -202,9 +202,8 @@ class LMEnc(nn.Module):
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
         mask = tokens != PAD
-        # one-hot lookup: its gradient in the batched GRPO replay is a matmul, not a scatter
-        x = OneHotEmbed(VOCAB_SIZE, self.dim, dtype=self.dtype,
-                        embedding_init=nn.initializers.normal(0.02), name="Embed_0")(tokens)
+        x = nn.Embed(VOCAB_SIZE, self.dim, dtype=self.dtype,
+                     embedding_init=nn.initializers.normal(0.02))(tokens)
         x = x + self.param("pos", nn.initializers.normal(0.02),
                            (tokens.shape[0], self.dim)).astype(self.dtype)
         for _ in range(self.layers):

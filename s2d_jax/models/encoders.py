@@ -36,23 +36,6 @@ def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(x * m[:, None], axis=0) / jnp.maximum(jnp.sum(m), 1).astype(x.dtype)
 
 
-class OneHotEmbed(nn.Embed):
-    """``nn.Embed`` (same parameter and init) looked up as one_hot(tokens) @ table.
-
-    Inside a vmapped step the gather's gradient is a scatter-add of every example's rows
-    into the table (on an H100, 23 ms of a 1 s GRPO iteration for the prompt encoder);
-    as a matmul, vmap folds the batch into the rows and the gradient is one dense
-    one_hotᵀ @ g. ``Precision.HIGHEST`` keeps the float32 lookup exact on GPUs (no TF32).
-    """
-
-    def __call__(self, inputs: jax.Array) -> jax.Array:
-        if not jnp.issubdtype(inputs.dtype, jnp.integer):
-            raise ValueError(f"OneHotEmbed input must be integer tokens, got {inputs.dtype}")
-        table = jnp.asarray(self.embedding, self.dtype or self.embedding.dtype)
-        one_hot = jax.nn.one_hot(inputs, self.num_embeddings, dtype=table.dtype)
-        return jnp.matmul(one_hot, table, precision=jax.lax.Precision.HIGHEST)
-
-
 class VisionEncoder(nn.Module):
     """Small CNN over the RGB image [H, W, 3] in [0, 1] -> f_base [d_h] (depth unused)."""
 

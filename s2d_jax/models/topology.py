@@ -203,37 +203,17 @@ def relative_body(pos: jax.Array, pose: jax.Array) -> jax.Array:
                       d[..., 2]], axis=-1)
 
 
-def node_geometry(g: GraphState, pose: jax.Array, pos_scale: float) -> jax.Array:
-    """Node geometry [V, 7]: relative position / pos_scale, explored, frontier, current,
-    d_G(v_t, v) / pos_scale; zeros for unused slots. The GCN input is emb ‖ geometry."""
+def node_features(g: GraphState, pose: jax.Array, pos_scale: float) -> jax.Array:
+    """GCN input [V, d + 7]: embedding ‖ geometry (relative position / pos_scale, flags,
+    d_G(v_t, v) / pos_scale)."""
     ids = jnp.arange(g.valid.shape[0])
     rel = relative_body(g.pos, pose) / pos_scale
     dg = g.dist[g.current]
     geo = jnp.concatenate([
         rel, g.explored[:, None], (g.valid & ~g.explored)[:, None], (ids == g.current)[:, None],
         jnp.where(jnp.isfinite(dg), dg / pos_scale, 0.0)[:, None]], axis=-1)
-    return jnp.where(g.valid[:, None], geo, 0.0)
-
-
-class ConcatDense(nn.Module):
-    """Dense layer (no bias) over the concatenation of ``parts`` without forming it:
-    Σ_i part_i @ kernel[rows of part i]. Same ``kernel`` parameter and init as
-    ``nn.Dense(use_bias=False)`` on the concatenated input; a batched replay no longer
-    writes the [V, d + 7] concatenation (on an H100, 2 % of a GRPO iteration)."""
-
-    features: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, *parts: jax.Array) -> jax.Array:
-        dims = [x.shape[-1] for x in parts]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (sum(dims), self.features)).astype(self.dtype)
-        out, start = 0, 0
-        for x, d in zip(parts, dims):
-            out = out + x.astype(self.dtype) @ kernel[start:start + d]
-            start += d
-        return out
+    geo = jnp.where(g.valid[:, None], geo, 0.0)
+    return jnp.concatenate([g.emb.astype(jnp.float32), geo], axis=-1)
 
 
 class TopologyFusion(nn.Module):
@@ -248,11 +228,10 @@ class TopologyFusion(nn.Module):
     def __call__(self, f_hat: jax.Array, g: GraphState, pose: jax.Array) -> jax.Array:
         dt = self.dtype
         a_hat = normalized_adjacency(g.adj, g.valid).astype(dt)
+        x = node_features(g, pose, self.pos_scale).astype(dt)
         b1 = self.param("gcn1_bias", nn.initializers.zeros, (self.d_h,)).astype(dt)
         b2 = self.param("gcn2_bias", nn.initializers.zeros, (self.d_h,)).astype(dt)
-        x = ConcatDense(self.d_h, dtype=dt, name="gcn1")(g.emb, node_geometry(g, pose,
-                                                                            self.pos_scale))
-        x = nn.gelu(a_hat @ x + b1)
+        x = nn.gelu(a_hat @ nn.Dense(self.d_h, use_bias=False, dtype=dt, name="gcn1")(x) + b1)
         u = a_hat @ nn.Dense(self.d_h, use_bias=False, dtype=dt, name="gcn2")(x) + b2
         att = FewQueryAttention(self.num_heads, dtype=dt, name="mha")(f_hat[None], u, g.valid)
         return nn.LayerNorm(dtype=dt, name="ln")(f_hat.astype(dt) + att[0])
