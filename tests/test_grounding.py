@@ -125,6 +125,27 @@ def test_box_median_equals_numpy_with_ties_and_even_counts(decimals):
         assert float(med[i]) == (float(np.median(vals)) if vals.size else 0.0)  # exact
 
 
+@pytest.mark.parametrize("hw", [(7, 5), (1, 1), (3, 40)])
+def test_box_median_when_blocks_are_padded(hw):
+    # the sorted pixels are cut into blocks of isqrt(P − 1) + 1: 35 pixels -> 6 blocks of 6
+    # (one padded slot), 1 pixel -> one block of 1, 120 pixels -> 11 blocks of 11 (one padded)
+    from s2d_jax.models.grounding import _box_median_depth
+
+    h, w = hw
+    rng = np.random.RandomState(2)
+    depth = np.round(rng.uniform(-5, 130, (h, w)), 1).astype(np.float32)
+    u0, v0 = rng.randint(0, w, 30), rng.randint(0, h, 30)
+    boxes = np.stack([u0, v0, np.minimum(w, u0 + rng.randint(0, w + 1, 30)),
+                      np.minimum(h, v0 + rng.randint(0, h + 1, 30))], 1)
+    boxes[0] = [0, 0, w, h]  # the whole image
+    med, n = _box_median_depth(jnp.asarray(boxes), jnp.asarray(depth), D_SENS)
+    for i, (a, b, c, d) in enumerate(boxes):
+        vals = depth[b:d, a:c]
+        vals = vals[(vals > 0) & (vals < D_SENS)]
+        assert int(n[i]) == vals.size
+        assert float(med[i]) == (float(np.median(vals)) if vals.size else 0.0)
+
+
 # ----------------------------------------------------------------------------- module
 
 D, K, DO = 16, 3, 6

@@ -116,6 +116,24 @@ def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_pa
                                                   jax.eval_shape(trainer.grpo_step, state, key))
 
 
+def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_params):
+    """The bench's unfused loop (one jitted call per time step from Python) must be the same
+    work as the fused rollout inside grpo_step: same actions, logits and reward terms."""
+    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(31)
+    fused = jax.device_get(jax.jit(trainer.grpo_collect)(state, key).transitions)
+    loop = jax.device_get(trainer.grpo_collect_loop(state, key).transitions)
+    t = CFG.grpo.horizon or CFG.env.max_steps
+    b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
+    assert loop.action.shape == fused.action.shape == (t, b)
+    np.testing.assert_array_equal(loop.action, fused.action)
+    np.testing.assert_array_equal(loop.mask, fused.mask)
+    np.testing.assert_allclose(loop.logits, fused.logits, atol=1e-4)
+    np.testing.assert_allclose(loop.aux["ref_logits"], fused.aux["ref_logits"], atol=1e-4)
+    for name, v in fused.extras.items():
+        np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
+
+
 def test_nan_update_is_skipped_and_counted():
     opt = make_optimizer(1e-2, 10, 1.0)
     params = {"w": jnp.ones(3), "b": jnp.zeros(())}
