@@ -177,3 +177,16 @@ def test_bad_input_errors(env, fns, episodes):
         NavEnv(apply_overrides(EnvConfig(), {"camera.width": 0}))
     with pytest.raises(ValueError, match="unknown action preset"):
         NavEnv(apply_overrides(EnvConfig(), {"preset": "habitat"}))
+
+
+def test_importing_the_env_prints_nothing_about_the_absent_warp_backend():
+    """mujoco.mjx prints "Failed to import warp" to stdout when Warp is absent; the
+    package filters those two lines (s2d_jax.envs._import_mjx_quietly)."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import s2d_jax.envs.nav_env, sys; print('mjx' in sys.modules['mujoco'].__dict__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=dict(os.environ, JAX_PLATFORMS="cpu"), check=True).stdout
+    assert out.strip().splitlines() == ["True"], out

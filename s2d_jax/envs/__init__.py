@@ -8,7 +8,26 @@ step limit and metric protocol; ``config_overrides`` takes dotted keys of
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 from s2d_jax.configs import AERIALVLN_ENV, OPENFLY_ENV, EnvConfig, apply_overrides
+
+
+def _import_mjx_quietly() -> None:
+    """Import ``mujoco.mjx`` once, dropping the two lines it prints to stdout when the
+    optional Warp backend is not installed ("Failed to import warp: ...", "Failed to
+    import mujoco_warp: ..."). The simulator calls MJX's JAX backend only, so those lines
+    would only mislead; anything else printed is passed through."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        import mujoco.mjx  # noqa: F401
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+            print(line)
+
+
+_import_mjx_quietly()
 
 ENV_CONFIGS: dict[str, EnvConfig] = {
     "openfly-synth": OPENFLY_ENV,
