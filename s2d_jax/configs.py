@@ -295,7 +295,8 @@ AERIALVLN_ENV = EnvConfig(
 )
 
 _PRESETS: dict[str, TrainConfig] = {
-    # 2-core CPU, 7 min 11 s measured: 32x32 views, d_h 64, BC 700 x 8 expert episodes.
+    # 2-core CPU: 6 min 36 s on one machine, 22 min 16 s on a 3.2x slower one (docs/RESULTS.md);
+    # 32x32 views, d_h 64, BC 700 x 8 expert episodes.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
         bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40),
