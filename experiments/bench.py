@@ -55,7 +55,8 @@ def _config(args):
         scene=dataclasses.replace(cfg.env.scene, num_objects=args.objects))
     model = dataclasses.replace(cfg.model, history=args.history, d_h=args.d_h,
                                 compute_dtype=args.dtype)
-    return dataclasses.replace(cfg, env=env, model=model)
+    clip_cfg = dataclasses.replace(cfg.clip, compute_dtype=args.clip_dtype or args.dtype)
+    return dataclasses.replace(cfg, env=env, model=model, clip=clip_cfg)
 
 
 # Jitted: run eagerly, vmapped route sampling dispatches (and compiles) primitive by
@@ -221,6 +222,8 @@ def main(argv=None):
     p.add_argument("--d-h", type=int, default=64)
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
                    help="policy compute dtype (parameters stay float32)")
+    p.add_argument("--clip-dtype", default=None, choices=("float32", "bfloat16"),
+                   help="compute dtype of the reward's frozen image encoder (default: --dtype)")
     p.add_argument("--groups", type=int, default=None, help="GRPO episodes per iteration G")
     p.add_argument("--group-size", type=int, default=None, help="GRPO trajectories per group M")
     p.add_argument("--horizon", type=int, default=None, help="env max_steps for training benches")
@@ -254,6 +257,7 @@ def main(argv=None):
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "batch": args.batch, "image": args.image, "objects": args.objects,
            "history": args.history, "d_h": args.d_h, "dtype": args.dtype,
+           "clip_dtype": cfg.clip.compute_dtype,
            "groups": cfg.grpo.episodes_per_iter, "group_size": cfg.grpo.group_size,
            "horizon": cfg.grpo.horizon or cfg.env.max_steps,
            "epochs": cfg.grpo.epochs, "minibatches": cfg.grpo.minibatches,

@@ -200,6 +200,9 @@ class ClipConfig:
     image_width: int = 16  # channels of the first conv layer of ψ_I
     text_width: int = 64  # token width of ψ_T
     min_pixels: int = 4  # an object is "visible" in a training view from this many pixels
+    # Convolutions of the frozen ψ_I inside the reward and the revisit test: "float32" |
+    # "bfloat16" (parameters stay float32; pre-training always runs in float32).
+    compute_dtype: str = "float32"
 
 
 @dataclass(frozen=True)

@@ -120,6 +120,23 @@ def test_load_errors_name_the_path(params, tmp_path):
 def test_bad_config():
     with pytest.raises(ValueError, match="text_width"):
         clip.init_clip(jax.random.PRNGKey(0), ClipConfig(text_width=10), VOCAB, HW, N)
+    with pytest.raises(ValueError, match="ClipConfig.compute_dtype='float16'"):
+        clip.check_clip_config(ClipConfig(compute_dtype="float16"))
+
+
+def test_bfloat16_image_encoder_close_to_float32(params):
+    """The reward's bf16 ψ_I: float32 output, unit norm, within bf16 rounding of float32."""
+    images, _, _ = _synthetic(jax.random.PRNGKey(3), b=4)
+    img32 = _enc_img(params, images)
+    img16 = jax.jit(jax.vmap(lambda p, x: clip.encode_image(p, x, "bfloat16"),
+                             in_axes=(None, 0)))(params, images)
+    assert img16.dtype == jnp.float32
+    np.testing.assert_allclose(np.linalg.norm(img16, axis=-1), 1.0, rtol=1e-5)
+    # bf16 keeps 8 significant bits (relative error 2^-9 ≈ 0.002 a rounding); through 4
+    # convolutions the embeddings must still agree to a cosine of 0.999, yet not bit for bit
+    cos = np.sum(np.asarray(img16) * np.asarray(img32), axis=-1)
+    assert np.all(cos > 0.999), cos
+    assert not np.array_equal(np.asarray(img16), np.asarray(img32))
 
 
 # ----------------------------------------------------------------------------- dataset

@@ -22,6 +22,7 @@ import optax
 from flax import struct
 
 from s2d_jax.configs import ClipConfig, EnvConfig
+from s2d_jax.models.encoders import DTYPES
 from s2d_jax.envs import camera, language, tasks
 
 
@@ -30,21 +31,27 @@ def _l2n(x: jnp.ndarray) -> jnp.ndarray:
 
 
 class ImageEncoder(nn.Module):
-    """ψ_I: small CNN, rgb [..., H, W, 3] in [0, 1] -> L2-normalised [..., E]."""
+    """ψ_I: small CNN, rgb [..., H, W, 3] in [0, 1] -> L2-normalised [..., E].
+
+    ``dtype`` is the convolutions' compute dtype (parameters stay float32); the pooled
+    features, the head and the normalisation are float32 whatever it is.
+    """
 
     embed_dim: int
     width: int = 16
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, rgb):
-        x = rgb * 2.0 - 1.0
+        x = (rgb * 2.0 - 1.0).astype(self.dtype)
         pooled = []
         for i, (ch, stride) in enumerate([(1, 1), (2, 2), (4, 2), (4, 2)]):
-            x = nn.relu(nn.Conv(self.width * ch, (3, 3), strides=stride, name=f"conv{i}")(x))
+            x = nn.relu(nn.Conv(self.width * ch, (3, 3), strides=stride, dtype=self.dtype,
+                                name=f"conv{i}")(x))
             # multi-scale pooling: max finds small salient landmarks (a few pixels) already
             # in the early layers, mean summarises the layout
             pooled += [jnp.max(x, axis=(-3, -2))] + ([jnp.mean(x, axis=(-3, -2))] if i == 3 else [])
-        x = jnp.concatenate(pooled, -1)
+        x = jnp.concatenate(pooled, -1).astype(jnp.float32)
         x = nn.relu(nn.Dense(2 * self.embed_dim, name="fc")(nn.LayerNorm(name="ln")(x)))
         return _l2n(nn.Dense(self.embed_dim, name="proj")(x))
 
@@ -99,8 +106,8 @@ class ClipParams:
     text_width: int = struct.field(pytree_node=False)
 
 
-def _modules(params: ClipParams) -> tuple[ImageEncoder, TextEncoder]:
-    return (ImageEncoder(params.embed_dim, params.image_width),
+def _modules(params: ClipParams, dtype: str = "float32") -> tuple[ImageEncoder, TextEncoder]:
+    return (ImageEncoder(params.embed_dim, params.image_width, DTYPES[dtype]),
             TextEncoder(params.vocab_size, params.embed_dim, params.text_width))
 
 
@@ -124,10 +131,14 @@ def init_clip(key, cfg: ClipConfig, vocab_size: int, image_hw: tuple[int, int],
     return shell.replace(image=img, text=txt)
 
 
-def encode_image(params: ClipParams, rgb) -> jnp.ndarray:
-    """ψ_I(I): rgb [H, W, 3] in [0, 1] -> L2-normalised [E]."""
+def encode_image(params: ClipParams, rgb, compute_dtype: str = "float32") -> jnp.ndarray:
+    """ψ_I(I): rgb [H, W, 3] in [0, 1] -> L2-normalised float32 [E].
+
+    ``compute_dtype`` ("float32" | "bfloat16") is that of the convolutions only
+    (:class:`ImageEncoder`); training always uses float32.
+    """
     chex.assert_rank(rgb, 3)
-    return _modules(params)[0].apply(params.image, rgb)
+    return _modules(params, compute_dtype)[0].apply(params.image, rgb)
 
 
 def encode_text(params: ClipParams, tokens, mask) -> jnp.ndarray:
@@ -248,13 +259,17 @@ def make_clip_batch(key, env_cfg: EnvConfig, batch: int, min_pixels: int = 4,
     return _views(key, env_cfg, batch, min_pixels, split)[:3]
 
 
-def _check_clip_config(cfg: ClipConfig) -> None:
+def check_clip_config(cfg: ClipConfig) -> None:
+    """One clear ValueError naming the first bad ``ClipConfig`` field."""
     for name in ("steps", "batch"):
         if getattr(cfg, name) < (2 if name == "batch" else 1):
             raise ValueError(f"ClipConfig.{name}={getattr(cfg, name)} is too small")
     for name in ("lr", "temperature"):
         if not getattr(cfg, name) > 0.0:
             raise ValueError(f"ClipConfig.{name} must be positive, got {getattr(cfg, name)}")
+    if cfg.compute_dtype not in DTYPES:
+        raise ValueError(f"ClipConfig.compute_dtype={cfg.compute_dtype!r} must be one of "
+                         f"{tuple(DTYPES)}")
 
 
 def train_clip(key, env_cfg: EnvConfig, clip_cfg: ClipConfig):
@@ -266,7 +281,7 @@ def train_clip(key, env_cfg: EnvConfig, clip_cfg: ClipConfig):
     Returns (params, metrics) with "clip/loss" (mean of the last 10 steps),
     "clip/loss_first", "clip/acc_i2t" (in-batch, last 10 steps) and "clip/train_s".
     """
-    _check_clip_config(clip_cfg)
+    check_clip_config(clip_cfg)
     vocab = language.default_vocabulary()
     k_init, k_data = jax.random.split(key)
     cam = env_cfg.camera

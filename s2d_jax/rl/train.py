@@ -105,6 +105,7 @@ def guarded_update(optimizer, state: TrainState, loss, grads) -> tuple[TrainStat
 @functools.lru_cache(maxsize=8)
 def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     """Build the trainer's pure functions for ``config`` (see module docstring)."""
+    clip.check_clip_config(config.clip)
     env = NavEnv(config.env)
     env_cfg = config.env
     policy = make_policy(config.model, env_cfg)
@@ -116,6 +117,10 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     grpo_opt = make_optimizer(g_cfg.lr, g_cfg.iterations * g_cfg.epochs * g_cfg.minibatches,
                               g_cfg.max_grad_norm)
     v_reset = jax.vmap(env.reset)
+    # ψ_I on every new view, [B, H, W, 3] -> [B, E], in ClipConfig.compute_dtype
+    encode_views = jax.vmap(functools.partial(clip.encode_image,
+                                              compute_dtype=config.clip.compute_dtype),
+                            in_axes=(None, 0))
 
     def shard(tree):
         if mesh is None:
@@ -177,12 +182,11 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                           clip_params=copy(clip_params))
 
     def reward_hook(clip_params, txt_emb, rparams):
-        enc = jax.vmap(clip.encode_image, in_axes=(None, 0))
         step_terms = jax.vmap(rewards.composite_reward,
                               in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None))
 
         def hook(rstate, state, act, next_state):
-            emb_next = enc(clip_params, next_state.obs.rgb)
+            emb_next = encode_views(clip_params, next_state.obs.rgb)
             t = state.info["step"] + 1  # paper's 1-based step of this action
             rstate_new, terms = step_terms(
                 rstate, t, act.action == 0, state.info["dist"], next_state.info["dist"],
@@ -203,7 +207,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         state0 = reset_batch(key_reset, episodes)
         txt_emb = jax.vmap(clip.encode_text, in_axes=(None, 0, 0))(
             clip_params, episodes.tokens, episodes.token_mask)
-        emb0 = jax.vmap(clip.encode_image, in_axes=(None, 0))(clip_params, state0.obs.rgb)
+        emb0 = encode_views(clip_params, state0.obs.rgb)
         rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0))(
             config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
         return state0, shard(rstate0), txt_emb
