@@ -22,5 +22,7 @@ def test_sharded_bc_step_matches_single_device(request):
     assert res["devices"] == 4
     # The batch axis is split over the mesh: each of the 4 devices holds 2 of 8 episodes.
     assert res["num_shards"] == 4 and res["shard_shapes"] == [[2, 4]]
+    # The state starts replicated over the mesh, as the step returns it: one compilation.
+    assert res["bc_step_compiles"] == 1, res
     assert abs(res["loss_single"] - res["loss_sharded"]) < 1e-4 * max(1.0, res["loss_single"])
     assert res["max_param_diff"] < 1e-4 * max(1.0, res["param_scale"]), res

@@ -146,9 +146,15 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         return policy.init(key_pol, obs)
 
     def _new_state(params, optimizer, key, ref_params=None, clip_params=None):
-        return TrainState(params=params, opt_state=optimizer.init(params), ref_params=ref_params,
-                          clip_params=clip_params, step=jnp.zeros((), jnp.int32),
-                          skipped=jnp.zeros((), jnp.int32), rng=jnp.copy(key))
+        state = TrainState(params=params, opt_state=optimizer.init(params),
+                           ref_params=ref_params, clip_params=clip_params,
+                           step=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32),
+                           rng=jnp.copy(key))
+        if mesh is not None:
+            # Replicated over the mesh, as the step returns it: otherwise the second call
+            # sees other input shardings than the first and compiles the step again.
+            state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
+        return state
 
     # ------------------------------------------------------------------ BC
     def bc_init(params, key):

@@ -32,6 +32,8 @@ def main():
     key = jax.random.PRNGKey(1)
     s1, m1 = single.bc_step(single.bc_init(params, key), key)
     s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
+    # A second call on the step's own output must reuse the first compilation.
+    jax.block_until_ready(sharded.bc_step(jax.tree.map(jax.numpy.copy, s4), key))
     # The rollout batch really is split over the mesh: 2 of the 8 episodes per device.
     episodes = jax.jit(lambda k: sharded_episodes(sharded, cfg, k))(key)
     shards = {tuple(s.data.shape) for s in episodes.addressable_shards}
@@ -41,7 +43,8 @@ def main():
     print(json.dumps({"devices": len(jax.devices()), "loss_single": float(m1["bc/loss"]),
                       "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
                       "param_scale": scale, "shard_shapes": sorted(shards),
-                      "num_shards": len(episodes.addressable_shards)}))
+                      "num_shards": len(episodes.addressable_shards),
+                      "bc_step_compiles": int(sharded.bc_step._cache_size())}))
 
 
 def sharded_episodes(trainer, cfg, key):
