@@ -22,8 +22,8 @@ import optax
 from flax import struct
 
 from s2d_jax.configs import ClipConfig, EnvConfig
-from s2d_jax.models.encoders import DTYPES
 from s2d_jax.envs import camera, language, tasks
+from s2d_jax.models.encoders import DTYPES
 
 
 def _l2n(x: jnp.ndarray) -> jnp.ndarray:
