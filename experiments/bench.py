@@ -32,6 +32,7 @@ import numpy as np
 from s2d_jax.configs import CameraConfig, SceneConfig, preset
 from s2d_jax.envs import actions, camera, scene, tasks
 from s2d_jax.envs.nav_env import NavEnv
+from s2d_jax.models.encoders import DTYPES
 from s2d_jax.rl.train import GRPO_REPLAYS
 
 ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
@@ -220,9 +221,9 @@ def main(argv=None):
     p.add_argument("--objects", type=int, default=64)
     p.add_argument("--history", type=int, default=8)
     p.add_argument("--d-h", type=int, default=64)
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+    p.add_argument("--dtype", default="float32", choices=tuple(DTYPES),
                    help="policy compute dtype (parameters stay float32)")
-    p.add_argument("--clip-dtype", default=None, choices=("float32", "bfloat16"),
+    p.add_argument("--clip-dtype", default=None, choices=tuple(DTYPES),
                    help="compute dtype of the reward's frozen image encoder (default: --dtype)")
     p.add_argument("--groups", type=int, default=None, help="GRPO episodes per iteration G")
     p.add_argument("--group-size", type=int, default=None, help="GRPO trajectories per group M")
