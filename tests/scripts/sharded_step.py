@@ -32,7 +32,8 @@ def main():
     key = jax.random.PRNGKey(1)
     s1, m1 = single.bc_step(single.bc_init(params, key), key)
     s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
-    # A second call on the step's own output must reuse the first compilation.
+    # A second call on the step's own output must reuse the first compilation. It gets a
+    # copy: the step donates its state, and s4 is compared with s1 below.
     jax.block_until_ready(sharded.bc_step(jax.tree.map(jax.numpy.copy, s4), key))
     # The rollout batch really is split over the mesh: 2 of the 8 episodes per device.
     episodes = jax.jit(lambda k: sharded_episodes(sharded, cfg, k))(key)
