@@ -29,11 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.configs import CameraConfig, SceneConfig, preset
+from s2d_jax.configs import GRPO_REPLAYS, CameraConfig, SceneConfig, preset
 from s2d_jax.envs import actions, camera, scene, tasks
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.encoders import DTYPES
-from s2d_jax.rl.train import GRPO_REPLAYS
 
 ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
 
@@ -66,7 +65,7 @@ _sample_episodes = jax.jit(tasks.sample_split_episodes, static_argnums=(1, 2, 3)
 
 
 def _batch_states(env: NavEnv, b: int, key):
-    episodes = _sample_episodes(key, "train", b, env.config)
+    episodes = _sample_episodes(key, "train", b, env.config)[0]
     return jax.jit(jax.vmap(env.reset))(jax.random.split(key, b), episodes)
 
 
@@ -169,7 +168,7 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
     agent_steps = g * m * t
     if "rollout" in which:
         episodes = rollout.repeat_episodes(
-            _sample_episodes(key, "train", g, cfg.env), m)
+            _sample_episodes(key, "train", g, cfg.env)[0], m)
 
         @jax.jit
         def fused_rollout(params, key):

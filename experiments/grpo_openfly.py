@@ -56,7 +56,8 @@ def parse_args(argv=None):
                    help="named configuration (default: quick)")
     p.add_argument("--run-dir", default=None,
                    help="output directory (default: runs/<preset>-seed<N>)")
-    p.add_argument("--seed", type=int, default=0, help="root PRNG seed (default: 0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="root PRNG seed, the same as --set seed=N (default: the preset's, 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config field (repeatable)")
     p.add_argument("--resume", action="store_true",
@@ -72,8 +73,6 @@ def parse_args(argv=None):
 
 
 def build_config(args):
-    import dataclasses
-
     from s2d_jax.configs import apply_overrides, preset
 
     overrides = {}
@@ -82,8 +81,12 @@ def build_config(args):
         if not sep or not key:
             raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
         overrides[key.strip()] = value.strip()
-    cfg = apply_overrides(preset(args.preset), overrides)
-    return dataclasses.replace(cfg, seed=args.seed)
+    if args.seed is not None:
+        if "seed" in overrides and str(args.seed) != overrides["seed"]:
+            raise ValueError(f"--seed {args.seed} and --set seed={overrides['seed']} disagree; "
+                             "give the seed once")
+        overrides["seed"] = str(args.seed)
+    return apply_overrides(preset(args.preset), overrides)
 
 
 def main(argv=None) -> int:
@@ -99,7 +102,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    run_dir = args.run_dir or os.path.join("runs", f"{args.preset}-seed{args.seed}")
+    run_dir = args.run_dir or os.path.join("runs", f"{args.preset}-seed{config.seed}")
     from s2d_jax.experiment import run
 
     t0 = time.time()

@@ -10,16 +10,70 @@ Two kinds of configuration (DESIGN.md §1.2):
 
 Presets are looked up by name with :func:`preset`; overrides are applied with
 :func:`apply_overrides`, which names the offending key on bad input.
+
+Every rule on a field's range or closed set of values lives here, once, in the
+``__post_init__`` of the dataclass that owns the field (rules that relate two sections
+in :meth:`TrainConfig.__post_init__` and :func:`check_model_env`): a config that exists is
+valid, so a bad ``--set`` stops before any work starts, with one message naming the field.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import typing
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+ACTION_PRESETS = ("openfly", "aerialvln")
+DYNAMICS = ("kinematic", "mjx")
+PROTOCOLS = ("openfly", "aerialvln")
+SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/tasks.py
+COMPUTE_DTYPES = ("float32", "bfloat16")  # models.encoders.DTYPES maps them to jnp dtypes
+GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored_logits
+SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward
+GRAVITY = 9.81  # m/s²
+
+
+def _require(ok: bool, where: str, want: str, got) -> None:
+    """One clear ``ValueError`` naming the field ``where`` (``Class.field``)."""
+    if not ok:
+        raise ValueError(f"{where} must be {want}, got {got!r}")
+
+
+def _one_of(value, choices, where: str) -> None:
+    _require(value in choices, where, f"one of {choices}", value)
+
+
+def _positive(obj, names: str) -> None:
+    for name in names.split():
+        _require(getattr(obj, name) > 0, f"{type(obj).__name__}.{name}", "positive",
+                 getattr(obj, name))
+
+
+def _at_least(obj, names: str, low) -> None:
+    for name in names.split():
+        _require(getattr(obj, name) >= low, f"{type(obj).__name__}.{name}", f">= {low}",
+                 getattr(obj, name))
+
+
+def _in_range(obj, name: str, lo, hi, closed=(True, True)) -> None:
+    v = getattr(obj, name)
+    ok = (v >= lo if closed[0] else v > lo) and (v <= hi if closed[1] else v < hi)
+    brackets = ("[" if closed[0] else "(") + f"{lo}, {hi}" + ("]" if closed[1] else ")")
+    _require(ok, f"{type(obj).__name__}.{name}", f"in {brackets}", v)
+
+
+def loop_radius(freq: float, damping: float, dt: float) -> float:
+    """Spectral radius of a PD-controlled double integrator under MuJoCo's
+    semi-implicit Euler step (ω' = ω + dt·α(θ, ω), θ' = θ + dt·ω'); < 1 is stable."""
+    a = freq * dt
+    step = np.array([[1 - 2 * damping * a, -freq * a], [dt * (1 - 2 * damping * a), 1 - a * a]])
+    return float(np.max(np.abs(np.linalg.eigvals(step))))
 
 # ----------------------------------------------------------------------------- env
 
@@ -44,6 +98,20 @@ class SceneConfig:
     setback: float = 1.0  # m, every box keeps this gap to its block (and quadrant) edges
     empty_lot_frac: float = 0.15  # probability that a building lot stays empty
 
+    def __post_init__(self):
+        lots = 4 * self.grid**2
+        _at_least(self, "grid", 1)
+        _in_range(self, "num_landmarks", 1, lots)
+        _at_least(self, "num_objects", max(self.num_landmarks, self.grid**2 + 1))
+        _positive(self, "street_width min_building_height")
+        _at_least(self, "setback", 0.0)
+        _require(self.block_size > 4.0 * self.setback + 2.0, "SceneConfig.block_size",
+                 f"> 4 setback + 2 = {4.0 * self.setback + 2.0} m (room for lots)",
+                 self.block_size)
+        _at_least(self, "max_building_height", self.min_building_height)
+        _in_range(self, "landmark_distractor_frac", 0.0, 1.0)
+        _in_range(self, "empty_lot_frac", 0.0, 1.0, (True, False))
+
     @property
     def pitch(self) -> float:
         return self.block_size + self.street_width
@@ -60,6 +128,14 @@ class CameraConfig:
     d_sens: float = 100.0  # m, sensor range; depth >= d_sens means no return
     object_chunk: int = 8  # ray caster: boxes tested per scan step (speed knob only)
 
+    def __post_init__(self):
+        _require(self.width > 0 and self.height > 0, "CameraConfig.width/height",
+                 "positive (resolution must be positive)", (self.width, self.height))
+        _in_range(self, "fov_deg", 0.0, 180.0, (False, False))
+        _in_range(self, "pitch_deg", -90.0, 90.0)
+        _positive(self, "d_sens")
+        _at_least(self, "object_chunk", 1)
+
 
 @dataclass(frozen=True)
 class PerceptionConfig:
@@ -68,6 +144,9 @@ class PerceptionConfig:
     k_max: int = 8  # K_max detector proposals per view
     m_max: int = 4  # M_max grounding outputs per view
     min_pixels: int = 2  # an object needs this many pixels to be proposed
+
+    def __post_init__(self):
+        _at_least(self, "k_max m_max min_pixels", 1)
 
 
 @dataclass(frozen=True)
@@ -91,6 +170,20 @@ class UAVConfig:
     yaw_freq: float = 7.4  # rad/s, yaw loop natural frequency
     att_damping: float = 0.55  # damping ratio of the attitude loops
 
+    def __post_init__(self):
+        _positive(self, "mass arm physics_dt yaw_torque_coeff max_thrust max_speed inertia_xy "
+                        "inertia_z pos_gain max_accel vel_gain att_freq yaw_freq att_damping")
+        _at_least(self, "substeps", 1)
+        _in_range(self, "max_tilt_deg", 0.0, 80.0, (False, False))
+        for name in ("att_freq", "yaw_freq"):
+            r = loop_radius(getattr(self, name), self.att_damping, self.physics_dt)
+            _require(r <= 0.95, f"UAVConfig.{name}", f"a stable loop at physics_dt="
+                     f"{self.physics_dt} s and att_damping={self.att_damping} (spectral radius "
+                     f"{r:.3f} > 0.95; lower it or the timestep)", getattr(self, name))
+        _require(4.0 * self.max_thrust > 1.2 * self.mass * GRAVITY, "UAVConfig.max_thrust",
+                 f"> 1.2 m g / 4 = {1.2 * self.mass * GRAVITY / 4:.2f} N per rotor (lift the "
+                 f"mass={self.mass} kg with margin)", self.max_thrust)
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -108,6 +201,23 @@ class EnvConfig:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     uav: UAVConfig = field(default_factory=UAVConfig)
     task: "TaskConfig" = field(default_factory=lambda: TaskConfig())
+
+    def __post_init__(self):
+        _one_of(self.preset, ACTION_PRESETS, "EnvConfig.preset (unknown action preset)")
+        _one_of(self.protocol, PROTOCOLS, "EnvConfig.protocol (unknown protocol)")
+        _one_of(self.dynamics, DYNAMICS, "EnvConfig.dynamics (unknown dynamics)")
+        _at_least(self, "max_steps", 1)
+        _positive(self, "success_radius")
+        _at_least(self, "collision_margin", 0.0)
+        # Task rules that involve the env's own fields.
+        t = self.task
+        _require(t.goal_height_above > self.collision_margin + 2.0,
+                 "TaskConfig.goal_height_above",
+                 f"> collision_margin + 2 m = {self.collision_margin + 2.0}",
+                 t.goal_height_above)
+        _require(t.min_start_goal >= self.success_radius, "TaskConfig.min_start_goal",
+                 f">= EnvConfig.success_radius = {self.success_radius} (no episode starts "
+                 "inside the success radius)", t.min_start_goal)
 
 
 @struct.dataclass
@@ -137,6 +247,15 @@ class TaskConfig:
     min_start_goal: float = 25.0  # strictly more than the success radius
     num_train_scenes: int = 64
     num_eval_scenes: int = 32
+
+    def __post_init__(self):
+        _at_least(self, "min_subgoals", 1)
+        _at_least(self, "max_subgoals", self.min_subgoals)
+        _positive(self, "altitude_min")
+        _at_least(self, "altitude_max", self.altitude_min)
+        _at_least(self, "max_tokens", 16)
+        _at_least(self, "max_ref_len", 8)
+        _at_least(self, "num_train_scenes num_eval_scenes", 1)
 
 
 # ----------------------------------------------------------------------------- model
@@ -168,13 +287,31 @@ class ModelConfig:
     lm_layers: int = 1
     frontier_bearing_deg: float = 30.0  # left/right motion primitives of the topology graph
 
+    def __post_init__(self):
+        _one_of(self.compute_dtype, COMPUTE_DTYPES, "ModelConfig.compute_dtype")
+        _at_least(self, "num_heads history max_nodes stagnation_window decoder_layers "
+                        "cnn_width vocab_size", 1)
+        _at_least(self, "max_nodes", 2)
+        for name in ("d_h", "lm_dim"):
+            v = getattr(self, name)
+            _require(v > 0 and v % self.num_heads == 0, f"ModelConfig.{name}",
+                     f"positive and divisible by num_heads={self.num_heads}", v)
+        _in_range(self, "key_frames", 1, self.history)
+        _at_least(self, "text_layers lm_layers", 0)
+        _positive(self, "node_spacing loc_eps")
+        _at_least(self, "frontier_bearing_deg", 0.0)
+
 
 # ----------------------------------------------------------------------------- training
 
 
 @struct.dataclass
 class RewardParams:
-    """Traced weights and thresholds of the composite reward (paper §3.4)."""
+    """Weights and thresholds of the composite reward (paper §3.4).
+
+    The goal term's radius ε_g is the env's success radius (``EnvConfig.success_radius``),
+    as the paper defines it, so it has no field of its own here.
+    """
 
     lam_p: jnp.ndarray | float = 1.0
     lam_g: jnp.ndarray | float = 1.0
@@ -182,7 +319,6 @@ class RewardParams:
     lam_r: jnp.ndarray | float = 0.05
     lam_c: jnp.ndarray | float = 0.1
     eps_n: jnp.ndarray | float = 1.0
-    eps_g: jnp.ndarray | float = 20.0
     eps_d: jnp.ndarray | float = 0.5
     delta_r: jnp.ndarray | float = 3.0
     delta_h: jnp.ndarray | float = 2.0
@@ -204,6 +340,12 @@ class ClipConfig:
     # "bfloat16" (parameters stay float32; pre-training always runs in float32).
     compute_dtype: str = "float32"
 
+    def __post_init__(self):
+        _at_least(self, "steps d_embed image_width text_width min_pixels", 1)
+        _at_least(self, "batch", 2)
+        _positive(self, "lr temperature")
+        _one_of(self.compute_dtype, COMPUTE_DTYPES, "ClipConfig.compute_dtype")
+
 
 @dataclass(frozen=True)
 class BCConfig:
@@ -213,6 +355,12 @@ class BCConfig:
     dagger_beta: float = 0.0  # prob. of executing the policy's action instead of the expert's
     horizon: int = 0  # rollout length for BC (0: env.max_steps); expert episodes end earlier
     schedule_steps: int = 0  # length of the learning-rate schedule (0: steps)
+
+    def __post_init__(self):
+        _at_least(self, "steps batch", 1)
+        _at_least(self, "horizon schedule_steps", 0)
+        _positive(self, "lr")
+        _in_range(self, "dagger_beta", 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -235,11 +383,33 @@ class GRPOConfig:
     # the gradient flows through the current step only). See rl/bc.py, stored_logits.
     replay: str = "recurrent"
 
+    def __post_init__(self):
+        _at_least(self, "iterations episodes_per_iter epochs minibatches", 1)
+        # A group of one has zero advantage (A = (R − μ) / (σ + ε) = 0): nothing to learn.
+        _at_least(self, "group_size", 2)
+        _require(self.episodes_per_iter % self.minibatches == 0, "GRPOConfig.episodes_per_iter",
+                 f"divisible by minibatches={self.minibatches}", self.episodes_per_iter)
+        _positive(self, "lr eps_adv max_grad_norm")
+        _in_range(self, "clip_eps", 0.0, 1.0, (False, False))
+        _at_least(self, "beta", 0.0)
+        _in_range(self, "gamma", 0.0, 1.0, (False, True))
+        _at_least(self, "horizon", 0)
+        _one_of(self.replay, GRPO_REPLAYS, "GRPOConfig.replay")
+
 
 @dataclass(frozen=True)
 class EvalConfig:
     episodes: int = 64  # per split
     splits: tuple[str, ...] = ("val_seen", "val_unseen", "test")
+
+    def __post_init__(self):
+        _at_least(self, "episodes", 1)
+        _require(isinstance(self.splits, tuple) and len(self.splits) > 0, "EvalConfig.splits",
+                 "a non-empty tuple of split names", self.splits)
+        for name in self.splits:
+            _one_of(name, SPLITS, "EvalConfig.splits (unknown split)")
+        _require(len(set(self.splits)) == len(self.splits), "EvalConfig.splits",
+                 "free of repeats", self.splits)
 
 
 @dataclass(frozen=True)
@@ -256,37 +426,57 @@ class TrainConfig:
     log_every: int = 10  # BC steps between log records (GRPO logs every iteration)
     eval_every: int = 100  # BC steps between quick val_unseen evaluations (GRPO: every 5 iters)
     checkpoint_every: int = 50  # BC steps (GRPO: iterations) between checkpoints
+    # How r_sem is paid (paper Eq. r_sem; see rl/rewards.py): "delta" pays the change
+    # λ_s (cos_{t+1} − cos_t), so its episode sum telescopes to λ_s (cos_T − cos_1) and
+    # hovering earns nothing; "absolute" pays λ_s cos_{t+1} every step, as the equation reads.
+    semantic_reward: str = "delta"
+
+    def __post_init__(self):
+        _require(isinstance(self.seed, numbers.Integral), "TrainConfig.seed", "an int",
+                 self.seed)
+        _at_least(self, "reward_window log_every eval_every checkpoint_every", 1)
+        _one_of(self.semantic_reward, SEMANTIC_REWARDS, "TrainConfig.semantic_reward")
+        check_reward_params(self.reward)
+        check_model_env(self.model, self.env)
+        for sec in ("bc", "grpo"):
+            h = getattr(self, sec).horizon
+            _require(h <= self.env.max_steps, f"{sec}.horizon",
+                     f"<= env.max_steps = {self.env.max_steps} (0: max_steps)", h)
+
+
+def check_reward_params(p: RewardParams) -> None:
+    """Range rules of the reward knobs that hold plain numbers (traced values pass)."""
+    rules = {"lam_p": (0.0, math.inf), "lam_g": (0.0, math.inf), "lam_s": (0.0, math.inf),
+             "lam_r": (0.0, math.inf), "lam_c": (0.0, math.inf), "eps_d": (0.0, math.inf),
+             "delta_h": (0.0, math.inf), "mu": (0.0, math.inf), "rho_v": (0.0, 1.0)}
+    for name in ("eps_n", "delta_r"):
+        v = getattr(p, name)
+        if isinstance(v, numbers.Real):
+            _require(v > 0, f"RewardParams.{name}", "positive", v)
+    for name, (lo, hi) in rules.items():
+        v = getattr(p, name)
+        if isinstance(v, numbers.Real):
+            _require(lo <= v <= hi, f"RewardParams.{name}", f"in [{lo}, {hi}]", v)
+
+
+def check_model_env(c: ModelConfig, env: EnvConfig) -> None:
+    """Rules of ModelConfig that involve the env (checked by TrainConfig and make_policy)."""
+    half_fov = env.camera.fov_deg / 2
+    _require(c.frontier_bearing_deg < half_fov, "ModelConfig.frontier_bearing_deg",
+             f"< camera.fov_deg / 2 = {half_fov}", c.frontier_bearing_deg)
+    # The structured prompt's fixed layout: BOS, K_r × (6 + 3 M_max), EOS (models/dta.py).
+    need = 2 + c.key_frames * (6 + 3 * env.perception.m_max)
+    _require(c.prompt_len >= need, "ModelConfig.prompt_len",
+             f">= {need} (2 + key_frames * (6 + 3 * perception.m_max))", c.prompt_len)
 
 
 # ----------------------------------------------------------------------------- presets
 
-ACTION_PRESETS = ("openfly", "aerialvln")
-DYNAMICS = ("kinematic", "mjx")
-PROTOCOLS = ("openfly", "aerialvln")
-
-
 def validate_env_config(cfg: EnvConfig) -> EnvConfig:
-    """Raise one clear ``ValueError`` naming the bad field."""
-    if cfg.preset not in ACTION_PRESETS:
-        raise ValueError(f"EnvConfig.preset: unknown action preset {cfg.preset!r}; "
-                         f"expected one of {ACTION_PRESETS}")
-    if cfg.protocol not in PROTOCOLS:
-        raise ValueError(f"EnvConfig.protocol: unknown protocol {cfg.protocol!r}; "
-                         f"expected one of {PROTOCOLS}")
-    if cfg.dynamics not in DYNAMICS:
-        raise ValueError(f"EnvConfig.dynamics: unknown dynamics {cfg.dynamics!r}; "
-                         f"expected one of {DYNAMICS}")
-    cam = cfg.camera
-    if cam.width <= 0 or cam.height <= 0:
-        raise ValueError(f"CameraConfig: resolution must be positive, got "
-                         f"width={cam.width}, height={cam.height}")
-    if not 0.0 < cam.fov_deg < 180.0:
-        raise ValueError(f"CameraConfig.fov_deg must lie in (0, 180), got {cam.fov_deg}")
-    if cfg.max_steps <= 0:
-        raise ValueError(f"EnvConfig.max_steps must be positive, got {cfg.max_steps}")
-    if cfg.scene.num_objects < (cfg.scene.grid**2) + 1:
-        raise ValueError(f"SceneConfig.num_objects={cfg.scene.num_objects} is too small "
-                         f"for a {cfg.scene.grid}x{cfg.scene.grid} grid")
+    """Check ``cfg`` again (``EnvConfig.__post_init__`` already did at construction)."""
+    cfg.__post_init__()
+    for sec in (cfg.scene, cfg.camera, cfg.perception, cfg.uav, cfg.task):
+        sec.__post_init__()
     return cfg
 
 
@@ -421,7 +611,13 @@ def apply_overrides(cfg, overrides: dict | None, _prefix: str = ""):
             flat[head] = _coerce(value, hints[head], full)
     for head, sub_over in nested.items():
         flat[head] = apply_overrides(getattr(cfg, head), sub_over, _prefix + head + ".")
-    return dataclasses.replace(cfg, **flat)
+    try:  # construction runs the section's __post_init__ rules
+        return dataclasses.replace(cfg, **flat)
+    except ValueError as err:
+        if "(after --set" in str(err) or not flat:
+            raise
+        keys = ", ".join(sorted(_prefix + k for k in overrides))
+        raise ValueError(f"{err} (after --set {keys})") from None
 
 
 def to_dict(cfg) -> dict:

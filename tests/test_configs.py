@@ -41,8 +41,8 @@ def test_bad_overrides_name_the_key(overrides, message):
 
 
 @pytest.mark.parametrize("overrides, message", [
-    ({"preset": "carla"}, "EnvConfig.preset: unknown action preset 'carla'"),
-    ({"dynamics": "airsim"}, "EnvConfig.dynamics: unknown dynamics 'airsim'"),
+    ({"preset": "carla"}, r"EnvConfig.preset \(unknown action preset\).*got 'carla'"),
+    ({"dynamics": "airsim"}, r"EnvConfig.dynamics \(unknown dynamics\).*got 'airsim'"),
     ({"camera.width": 0}, "resolution must be positive"),
     ({"camera.height": -4}, "resolution must be positive"),
     ({"camera.fov_deg": 190.0}, "fov_deg"),
@@ -69,3 +69,146 @@ def test_to_dict_is_json_ready():
 
     d = json.loads(json.dumps(to_dict(preset("quick")), default=float))
     assert d["env"]["camera"]["width"] == 32 and d["reward"]["lam_p"] == 1.0
+
+
+# Every field with a valid range or a closed set of values, tried as a user would with
+# --set: each bad value stops at once with one message naming the field and the key.
+BAD_VALUES = [
+    ("seed", "1.5", "expected int"),
+    ("reward_window", 0, "TrainConfig.reward_window"),
+    ("log_every", 0, "TrainConfig.log_every"),
+    ("eval_every", 0, "TrainConfig.eval_every"),
+    ("checkpoint_every", 0, "TrainConfig.checkpoint_every"),
+    ("semantic_reward", "sum", "TrainConfig.semantic_reward"),
+    ("env.preset", "carla", "EnvConfig.preset"),
+    ("env.protocol", "r2r", "EnvConfig.protocol"),
+    ("env.dynamics", "airsim", "EnvConfig.dynamics"),
+    ("env.max_steps", 0, "EnvConfig.max_steps"),
+    ("env.success_radius", 0.0, "EnvConfig.success_radius"),
+    ("env.collision_margin", -1.0, "EnvConfig.collision_margin"),
+    ("env.scene.grid", 0, "SceneConfig.grid"),
+    ("env.scene.num_objects", 10, "SceneConfig.num_objects"),
+    ("env.scene.num_landmarks", 0, "SceneConfig.num_landmarks"),
+    ("env.scene.block_size", 3.0, "SceneConfig.block_size"),
+    ("env.scene.street_width", 0.0, "SceneConfig.street_width"),
+    ("env.scene.min_building_height", 0.0, "SceneConfig.min_building_height"),
+    ("env.scene.max_building_height", 5.0, "SceneConfig.max_building_height"),
+    ("env.scene.landmark_distractor_frac", 1.5, "SceneConfig.landmark_distractor_frac"),
+    ("env.scene.setback", -1.0, "SceneConfig.setback"),
+    ("env.scene.empty_lot_frac", 1.0, "SceneConfig.empty_lot_frac"),
+    ("env.camera.width", 0, "CameraConfig.width"),
+    ("env.camera.fov_deg", 180.0, "CameraConfig.fov_deg"),
+    ("env.camera.pitch_deg", 95.0, "CameraConfig.pitch_deg"),
+    ("env.camera.d_sens", 0.0, "CameraConfig.d_sens"),
+    ("env.camera.object_chunk", 0, "CameraConfig.object_chunk"),
+    ("env.perception.k_max", 0, "PerceptionConfig.k_max"),
+    ("env.perception.m_max", 0, "PerceptionConfig.m_max"),
+    ("env.perception.min_pixels", 0, "PerceptionConfig.min_pixels"),
+    ("env.uav.mass", 0.0, "UAVConfig.mass"),
+    ("env.uav.substeps", 0, "UAVConfig.substeps"),
+    ("env.uav.max_tilt_deg", 85.0, "UAVConfig.max_tilt_deg"),
+    ("env.uav.att_freq", 200.0, "UAVConfig.att_freq"),
+    ("env.uav.max_thrust", 3.0, "UAVConfig.max_thrust"),
+    ("env.task.min_subgoals", 0, "TaskConfig.min_subgoals"),
+    ("env.task.max_subgoals", 0, "TaskConfig.max_subgoals"),
+    ("env.task.altitude_min", 0.0, "TaskConfig.altitude_min"),
+    ("env.task.altitude_max", 5.0, "TaskConfig.altitude_max"),
+    ("env.task.max_tokens", 8, "TaskConfig.max_tokens"),
+    ("env.task.max_ref_len", 4, "TaskConfig.max_ref_len"),
+    ("env.task.num_train_scenes", 0, "TaskConfig.num_train_scenes"),
+    ("env.task.num_eval_scenes", 0, "TaskConfig.num_eval_scenes"),
+    ("env.task.min_start_goal", 10.0, "TaskConfig.min_start_goal"),
+    ("env.task.goal_height_above", 2.0, "TaskConfig.goal_height_above"),
+    ("model.d_h", 15, "ModelConfig.d_h"),
+    ("model.num_heads", 0, "ModelConfig.num_heads"),
+    ("model.history", 0, "ModelConfig.history"),
+    ("model.key_frames", 9, "ModelConfig.key_frames"),
+    ("model.max_nodes", 1, "ModelConfig.max_nodes"),
+    ("model.stagnation_window", 0, "ModelConfig.stagnation_window"),
+    ("model.decoder_layers", 0, "ModelConfig.decoder_layers"),
+    ("model.text_layers", -1, "ModelConfig.text_layers"),
+    ("model.lm_layers", -1, "ModelConfig.lm_layers"),
+    ("model.lm_dim", 30, "ModelConfig.lm_dim"),
+    ("model.cnn_width", 0, "ModelConfig.cnn_width"),
+    ("model.vocab_size", 0, "ModelConfig.vocab_size"),
+    ("model.node_spacing", 0.0, "ModelConfig.node_spacing"),
+    ("model.loc_eps", 0.0, "ModelConfig.loc_eps"),
+    ("model.compute_dtype", "float16", "ModelConfig.compute_dtype"),
+    ("model.frontier_bearing_deg", 50.0, "ModelConfig.frontier_bearing_deg"),
+    ("model.prompt_len", 20, "ModelConfig.prompt_len"),
+    ("clip.steps", 0, "ClipConfig.steps"),
+    ("clip.batch", 1, "ClipConfig.batch"),
+    ("clip.lr", 0.0, "ClipConfig.lr"),
+    ("clip.temperature", 0.0, "ClipConfig.temperature"),
+    ("clip.d_embed", 0, "ClipConfig.d_embed"),
+    ("clip.min_pixels", 0, "ClipConfig.min_pixels"),
+    ("clip.compute_dtype", "int8", "ClipConfig.compute_dtype"),
+    ("bc.steps", 0, "BCConfig.steps"),
+    ("bc.batch", 0, "BCConfig.batch"),
+    ("bc.lr", -1e-3, "BCConfig.lr"),
+    ("bc.dagger_beta", 1.5, "BCConfig.dagger_beta"),
+    ("bc.horizon", -1, "BCConfig.horizon"),
+    ("bc.horizon", 500, "bc.horizon"),
+    ("grpo.iterations", 0, "GRPOConfig.iterations"),
+    ("grpo.episodes_per_iter", 0, "GRPOConfig.episodes_per_iter"),
+    ("grpo.group_size", 0, "GRPOConfig.group_size"),
+    ("grpo.group_size", 1, "GRPOConfig.group_size"),
+    ("grpo.epochs", 0, "GRPOConfig.epochs"),
+    ("grpo.minibatches", 3, "GRPOConfig.episodes_per_iter"),  # 4 episodes, 3 minibatches
+    ("grpo.lr", 0.0, "GRPOConfig.lr"),
+    ("grpo.clip_eps", 0.0, "GRPOConfig.clip_eps"),
+    ("grpo.beta", -0.1, "GRPOConfig.beta"),
+    ("grpo.eps_adv", 0.0, "GRPOConfig.eps_adv"),
+    ("grpo.gamma", 1.5, "GRPOConfig.gamma"),
+    ("grpo.max_grad_norm", 0.0, "GRPOConfig.max_grad_norm"),
+    ("grpo.horizon", 101, "grpo.horizon"),
+    ("grpo.replay", "parallel", "GRPOConfig.replay"),
+    ("eval.episodes", 0, "EvalConfig.episodes"),
+    ("eval.splits", "val_unseen,nosuch", "EvalConfig.splits"),
+    ("eval.splits", "test,test", "EvalConfig.splits"),
+    ("reward.lam_s", -0.1, "RewardParams.lam_s"),
+    ("reward.rho_v", 1.5, "RewardParams.rho_v"),
+    ("reward.eps_n", 0.0, "RewardParams.eps_n"),
+    ("reward.delta_r", 0.0, "RewardParams.delta_r"),
+    ("reward.mu", -1.0, "RewardParams.mu"),
+]
+
+
+@pytest.mark.parametrize("key, value, where", BAD_VALUES)
+def test_every_ranged_field_is_checked_when_set(key, value, where):
+    with pytest.raises(ValueError) as err:
+        apply_overrides(preset("quick"), {key: value})
+    msg = str(err.value)
+    assert where in msg and key in msg, msg
+
+
+def test_the_valid_values_pass():
+    """The boundary values each rule admits are accepted (the rules are not too strict)."""
+    cfg = apply_overrides(preset("quick"), {
+        "grpo.group_size": 2, "grpo.gamma": 1.0, "grpo.beta": 0.0, "bc.dagger_beta": 1.0,
+        "bc.horizon": 100, "env.scene.empty_lot_frac": 0.0, "reward.rho_v": 1.0,
+        "reward.lam_s": 0.0, "eval.splits": "train", "model.key_frames": 8,
+        "model.prompt_len": 2 + 8 * (6 + 3 * 4)})
+    assert cfg.grpo.group_size == 2 and cfg.eval.splits == ("train",)
+
+
+def test_the_main_job_rejects_bad_values_before_any_work(tmp_path, capsys):
+    from experiments import grpo_openfly
+
+    for flags, key in ((["--set", "grpo.group_size=0"], "grpo.group_size"),
+                       (["--set", "eval.splits=val_unseen,nosuch"], "eval.splits"),
+                       (["--seed", "1", "--set", "seed=7"], "--seed 1")):
+        run_dir = tmp_path / key.replace(".", "_")
+        rc = grpo_openfly.main(flags + ["--run-dir", str(run_dir), "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2 and key in err and "Traceback" not in err, err
+        assert not run_dir.exists()  # nothing was started or written
+
+
+def test_seed_flag_equals_set_seed():
+    from experiments.grpo_openfly import build_config, parse_args
+
+    assert build_config(parse_args(["--seed", "7"])).seed == 7
+    assert build_config(parse_args(["--set", "seed=7"])).seed == 7
+    assert build_config(parse_args(["--seed", "7", "--set", "seed=7"])).seed == 7
+    assert build_config(parse_args([])).seed == 0

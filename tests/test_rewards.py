@@ -100,33 +100,76 @@ def test_semantic_reward():
 
 W = 2
 PARAMS = RewardParams(lam_p=1.0, lam_g=2.0, lam_s=0.5, lam_r=1.0, lam_c=1.0, eps_n=1.0,
-                      eps_g=20.0, eps_d=0.5, delta_r=3.0, delta_h=2.0, rho_v=0.9, mu=0.5)
+                      eps_d=0.5, delta_r=3.0, delta_h=2.0, rho_v=0.9, mu=0.5)
+EPS_G = 20.0  # the success radius
 
 
-@functools.partial(jax.jit, static_argnames="window")
-def _run(pos, emb, dist, stop, txt, params, window):
+@functools.partial(jax.jit, static_argnames=("window", "semantic"))
+def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute"):
     """Scan composite_reward over a sequence: pos [T+1, 3], emb [T+1, E], dist [T+1]."""
-    rs0 = R.init_reward_state(window, emb.shape[-1], pos[0], emb[0])
+    rs0 = R.init_reward_state(window, emb.shape[-1], pos[0], emb[0], txt)
 
     def body(rs, k):
         t = k + 1  # 0-based scan index k -> paper step t = k + 1
         rs, terms = R.composite_reward(rs, t, stop[k], dist[k], dist[k + 1], dist[0],
-                                       pos[k + 1], emb[k + 1], txt, params, window)
+                                       pos[k + 1], emb[k + 1], txt, params, window, EPS_G,
+                                       semantic)
         return rs, (terms, rs.n_dev)
 
     return jax.lax.scan(body, rs0, jnp.arange(pos.shape[0] - 1))
 
 
+# observation j (1-based) = row j − 1
+HAND_POS = np.array([[0, 0, 10], [10, 0, 10], [12, 0, 10], [10, 0, 10], [0, 0, 10],
+                     [11, 0, 10]], np.float32)
+HAND_EMB = E[[0, 1, 1, 1, 0, 1]]
+HAND_DIST = np.array([100, 90, 95, 97, 96, 15], np.float32)
+HAND_STOP = np.array([False, False, False, False, True])
+
+
 @pytest.fixture(scope="module")
 def hand_sequence():
-    # observation j (1-based) = row j − 1
-    pos = np.array([[0, 0, 10], [10, 0, 10], [12, 0, 10], [10, 0, 10], [0, 0, 10],
-                    [11, 0, 10]], np.float32)
-    emb = E[[0, 1, 1, 1, 0, 1]]
-    dist = np.array([100, 90, 95, 97, 96, 15], np.float32)
-    stop = np.array([False, False, False, False, True])
-    rs, (terms, n_dev) = _run(pos, emb, dist, stop, jnp.asarray(E[0]), PARAMS, W)
+    rs, (terms, n_dev) = _run(HAND_POS, HAND_EMB, HAND_DIST, HAND_STOP, jnp.asarray(E[0]),
+                              PARAMS, W)
     return rs, jax.tree.map(np.asarray, terms), np.asarray(n_dev)
+
+
+def test_semantic_delta_form_on_the_hand_sequence():
+    # cos(ψ_I(I_j), e_a) for j = 1..6 with descriptors a, b, b, b, a, b: 1, 0, 0, 0, 1, 0.
+    # delta: λ_s (cos_{t+1} − cos_t) = 0.5 · (0−1, 0−0, 0−0, 1−0, 0−1)
+    _, (terms, _) = _run(HAND_POS, HAND_EMB, HAND_DIST, HAND_STOP, jnp.asarray(E[0]), PARAMS,
+                         W, "delta")
+    sem = np.asarray(terms["semantic"])
+    np.testing.assert_allclose(sem, [-0.5, 0.0, 0.0, 0.5, -0.5], atol=1e-6)
+    # It telescopes: Σ = λ_s (cos_6 − cos_1) = 0.5 · (0 − 1)
+    assert float(sem.sum()) == pytest.approx(-0.5, abs=1e-6)
+    # t = 5 total: 0.81 + 2 − 0.5 − (e^{−1} + e^{−0.5})
+    assert float(terms["total"][4]) == pytest.approx(
+        0.81 + 2.0 - 0.5 - math.exp(-0.5) - math.exp(-1.0), abs=1e-5)
+
+
+def _semantic_return(views, semantic):
+    """Σ_t r_sem over a trajectory whose views are rows of ``views`` (pose and distance fixed,
+    so every other term is zero or equal), with ψ_T(L) = (0.6, 0.8, 0, 0)."""
+    n = views.shape[0]
+    txt = jnp.asarray([0.6, 0.8, 0.0, 0.0], jnp.float32)
+    pos = np.tile(np.array([[0.0, 0.0, 10.0]], np.float32), (n, 1))
+    dist = np.full(n, 50.0, np.float32)
+    _, (terms, _) = _run(pos, views, dist, np.zeros(n - 1, bool), txt, PARAMS, W, semantic)
+    return float(np.asarray(terms["semantic"]).sum())
+
+
+def test_hovering_cannot_raise_the_semantic_return():
+    # Start view e_c (cos 0 with the instruction), then a view close to it (e_a: cos 0.6).
+    # Reaching e_a once and hovering there 6 more steps:
+    #   delta:    Σ = λ_s (cos_T − cos_1) = 0.5 (0.6 − 0) = 0.3 for either trajectory;
+    #   absolute: Σ = λ_s · 0.6 per step on e_a: 0.3 once, 0.3 · 7 = 2.1 after hovering.
+    direct = E[[2, 0]]
+    hover = E[[2, 0, 0, 0, 0, 0, 0, 0]]
+    assert _semantic_return(direct, "delta") == pytest.approx(0.3, abs=1e-6)
+    assert _semantic_return(hover, "delta") == pytest.approx(0.3, abs=1e-6)
+    assert _semantic_return(direct, "absolute") == pytest.approx(0.3, abs=1e-6)
+    assert _semantic_return(hover, "absolute") == pytest.approx(2.1, abs=1e-5)
 
 
 def test_composite_hand_sequence(hand_sequence):
@@ -164,6 +207,29 @@ def test_ring_buffer_contents(hand_sequence):
     assert bool(np.all(np.asarray(rs.hist_mask)))
 
 
+def test_path_terms_follow_the_paper_including_its_gaps():
+    """The paper's n^dev resets when a step does not move away by more than ε_d, so a turn in
+    place resets it; its altitude test keeps a 3 m vertical step (δ_h = 2 m) from being a
+    revisit, while flying up and back down is one (rl/rewards.py module docstring)."""
+    # Deviation: d = 100 → 104 (away, n = 1) → 104 (turn in place, n resets to 0) → 108 (n = 1)
+    # −λ_c min(n, 2)/2 d̄: t=1 −1·0.5·1.0 (d̄ = clip(104/100) = 1), t=2 0, t=3 −0.5·1.0
+    pos = np.tile(np.array([[0.0, 0.0, 10.0]], np.float32), (4, 1))
+    pos[1:, 0] = [5.0, 5.0, 10.0]
+    emb = E[[0, 1, 2, 3]]  # all views different: no revisit
+    _, (terms, n_dev) = _run(pos, emb, np.array([100, 104, 104, 108], np.float32),
+                             np.zeros(3, bool), jnp.asarray(E[0]), PARAMS, W)
+    np.testing.assert_array_equal(np.asarray(n_dev), [1, 0, 1])
+    np.testing.assert_allclose(np.asarray(terms["deviation"]), [-0.5, 0.0, -0.5], atol=1e-6)
+    # Revisit: z = 10 → 13 (up 3 m) → 10 (down) → 13, the same descriptor throughout.
+    # t=1: window ∅. t=2: obs 3 (z 10) vs obs 1 (z 10; j = 1, age t − j = 1): −e^{−0.5}.
+    # t=3: obs 4 (z 13) vs obs 2 (z 13, age 1) −e^{−0.5}; vs obs 1: |13 − 10| = 3 > δ_h.
+    pos = np.array([[0, 0, 10], [0, 0, 13], [0, 0, 10], [0, 0, 13]], np.float32)
+    _, (terms, _) = _run(pos, E[[0, 0, 0, 0]], np.full(4, 50.0, np.float32),
+                         np.zeros(3, bool), jnp.asarray(E[1]), PARAMS, W)
+    e1 = math.exp(-0.5)
+    np.testing.assert_allclose(np.asarray(terms["revisit"]), [0.0, -e1, -e1], atol=1e-6)
+
+
 def test_composite_first_steps_window():
     # obs 2 = obs 1: t = 1 has an empty window -> 0; t = 2 with obs 3 = obs 1 = obs 2:
     # window {1} (age 1) -> −e^{−0.5}; obs 2 is j = t and excluded.
@@ -187,4 +253,4 @@ def test_composite_vmaps_over_params():
 
 def test_bad_window():
     with pytest.raises(ValueError, match="window"):
-        R.init_reward_state(0, 4, jnp.zeros(3), jnp.zeros(4))
+        R.init_reward_state(0, 4, jnp.zeros(3), jnp.zeros(4), jnp.zeros(4))

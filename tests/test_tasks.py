@@ -233,3 +233,44 @@ def test_bad_task_config():
     bad = dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_start_goal=10.0))
     with pytest.raises(ValueError, match="min_start_goal"):
         tasks.sample_episode(jax.random.PRNGKey(0), bad)
+
+
+def _check_route_rules(cfg, eps):
+    """The validity rules, checked from the episodes' own arrays (not the sampler's flag)."""
+    t = cfg.task
+    start_goal = np.linalg.norm(eps.goal[:, :2] - eps.start_pose[:, :2], axis=-1)
+    assert np.all(start_goal > t.min_start_goal), start_goal.min()
+    assert np.all(start_goal > cfg.success_radius)  # never starts inside the success radius
+    assert np.all((eps.reference_len >= 2) & (eps.reference_len <= t.max_ref_len))
+    assert np.all(eps.token_mask.sum(-1) <= t.max_tokens)
+    # the reference runs from the start to the goal
+    np.testing.assert_allclose(eps.reference[:, 0], eps.start_pose[:, :3], atol=1e-4)
+    last = eps.reference[np.arange(len(eps.goal)), eps.reference_len - 1]
+    np.testing.assert_allclose(last, eps.goal, atol=1e-3)
+
+
+@pytest.mark.parametrize("cfg, n", [(OPENFLY_ENV, B), (AERIALVLN_ENV, 8)],
+                         ids=["openfly", "aerialvln"])
+def test_every_split_of_both_benchmarks_has_valid_routes(cfg, n):
+    for split in tasks.SPLITS:
+        eps, ok = tasks.make_split(split, n, cfg, with_valid=True)
+        assert np.asarray(ok).all(), split
+        _check_route_rules(cfg, _np(eps))
+
+
+def test_invalid_routes_are_resampled_or_refused():
+    """With min_start_goal = 140 m (openfly routes average 74 m start to goal) no
+    first-round candidate of these 16 val_unseen episodes was valid when measured; later
+    rounds find valid routes for most; an episode still without one is flagged, and make_split refuses the split naming it."""
+    cfg = dataclasses.replace(OPENFLY_ENV, task=dataclasses.replace(OPENFLY_ENV.task,
+                                                                    min_start_goal=140.0))
+    seeds, keys = tasks.split_keys("val_unseen", B, cfg)
+    uniq, inv = np.unique(np.asarray(seeds), return_inverse=True)
+    scenes = [tasks.scene_from_seed(int(sd), cfg) for sd in uniq]
+    scenes = jax.tree.map(lambda *xs: np.stack(xs)[inv], *scenes)
+    eps, ok = _np(tasks.sample_episodes(keys, scenes, cfg))
+    assert 0 < ok.sum() < B, ok  # resampling found most; some scenes have none this long
+    _check_route_rules(cfg, jax.tree.map(lambda x: x[ok], eps))
+    bad = np.flatnonzero(~ok)
+    with pytest.raises(ValueError, match=rf"split 'val_unseen': episode\(s\) \[{bad[0]}"):
+        tasks.make_split("val_unseen", B, cfg)

@@ -67,20 +67,6 @@ _TINY = 1e-9
 _FAR_BELOW = 1.0e7  # invalid boxes move this far below the ground: no ray reaches them
 
 
-def _validate(cam: CameraConfig) -> None:
-    if cam.width <= 0 or cam.height <= 0:
-        raise ValueError(f"CameraConfig: resolution must be positive, got "
-                         f"width={cam.width}, height={cam.height}")
-    if not 0.0 < cam.fov_deg < 180.0:
-        raise ValueError(f"CameraConfig.fov_deg must lie in (0, 180), got {cam.fov_deg}")
-    if not -90.0 <= cam.pitch_deg <= 90.0:
-        raise ValueError(f"CameraConfig.pitch_deg must lie in [-90, 90], got {cam.pitch_deg}")
-    if cam.d_sens <= 0.0:
-        raise ValueError(f"CameraConfig.d_sens must be positive, got {cam.d_sens}")
-    if cam.object_chunk < 1:
-        raise ValueError(f"CameraConfig.object_chunk must be >= 1, got {cam.object_chunk}")
-
-
 def focal_px(cam: CameraConfig) -> float:
     """Focal length in pixels, f = (W/2) / tan(fov/2)."""
     return (cam.width / 2.0) / math.tan(math.radians(cam.fov_deg) / 2.0)
@@ -95,7 +81,6 @@ def _camera_axes(cam: CameraConfig) -> np.ndarray:
 
 def _planar_rays(cam: CameraConfig) -> np.ndarray:
     """Body-frame pixel rays ``[H·W, 3]`` (row-major over v, u), scaled so r·a = 1."""
-    _validate(cam)
     f = focal_px(cam)
     v, u = np.meshgrid(np.arange(cam.height) + 0.5, np.arange(cam.width) + 0.5, indexing="ij")
     x_left = -(u - cam.width / 2.0) / f

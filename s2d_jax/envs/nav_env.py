@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from s2d_jax.configs import EnvConfig, NoiseParams, validate_env_config
+from s2d_jax.configs import EnvConfig, NoiseParams
 from s2d_jax.envs import actions, camera, perception, scene, tasks, uav
 from s2d_jax.envs.types import Episode, Observation
 
@@ -53,7 +53,7 @@ class NavEnv(Env):
     """UAV vision-language navigation env (holds static configuration only)."""
 
     def __init__(self, config: EnvConfig):
-        self._cfg = validate_env_config(config)
+        self._cfg = config  # valid by construction (EnvConfig.__post_init__)
         self._mjx_model = None
         if config.dynamics == "mjx":
             _, self._mjx_model = uav.make_mjx_model(config.uav)

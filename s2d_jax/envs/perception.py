@@ -26,15 +26,6 @@ from s2d_jax.envs.types import Grounding, Proposals, Scene
 NUM_LANDMARK_CATEGORIES = semantics.NUM_CATEGORIES - 1
 
 
-def _validate(pcfg: PerceptionConfig) -> None:
-    if pcfg.k_max < 1:
-        raise ValueError(f"PerceptionConfig.k_max must be >= 1, got {pcfg.k_max}")
-    if pcfg.m_max < 1:
-        raise ValueError(f"PerceptionConfig.m_max must be >= 1, got {pcfg.m_max}")
-    if pcfg.min_pixels < 1:
-        raise ValueError(f"PerceptionConfig.min_pixels must be >= 1, got {pcfg.min_pixels}")
-
-
 def instance_stats(inst: jnp.ndarray, num_objects: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Pixel count ``[S]`` int32 and pixel bounding box ``[S, 4]`` int32 of every object.
 
@@ -85,7 +76,6 @@ def detect_with_ids(inst: jnp.ndarray, depth: jnp.ndarray, scene: Scene, key: ja
     drawn *other* landmark category. Ids are −1 for invalid rows (privileged:
     never give them to the policy).
     """
-    _validate(pcfg)
     chex.assert_equal_shape([inst, depth])
     del depth  # the detector is image-only; φ reads the depth inside the box later
     num_s = scene.category.shape[0]
@@ -118,7 +108,6 @@ def ground(inst: jnp.ndarray, scene: Scene, mention_mask: jnp.ndarray,
     mentioned objects, up to M_max, largest first: category, color ``[M]``
     int32, box ``[M, 4]`` int32, valid ``[M]``.
     """
-    _validate(pcfg)
     num_s = scene.category.shape[0]
     chex.assert_shape(mention_mask, (num_s,))
     count, box = instance_stats(inst, num_s)

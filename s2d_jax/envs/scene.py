@@ -55,34 +55,6 @@ _LANDMARK_SHAPES = np.array(
 )
 
 
-def validate_scene_config(cfg: SceneConfig) -> SceneConfig:
-    """Raise one clear ``ValueError`` naming the bad ``SceneConfig`` field."""
-    lots = 4 * cfg.grid**2
-    if cfg.grid < 1:
-        raise ValueError(f"SceneConfig.grid must be >= 1, got {cfg.grid}")
-    if not 1 <= cfg.num_landmarks <= lots:
-        raise ValueError(f"SceneConfig.num_landmarks={cfg.num_landmarks} must lie in "
-                         f"[1, {lots}] (4 corner lots per block)")
-    if cfg.num_objects < cfg.num_landmarks:
-        raise ValueError(f"SceneConfig.num_objects={cfg.num_objects} is smaller than "
-                         f"num_landmarks={cfg.num_landmarks}")
-    if cfg.street_width <= 0.0:
-        raise ValueError(f"SceneConfig.street_width must be positive, got {cfg.street_width}")
-    if cfg.setback < 0.0 or cfg.block_size <= 4.0 * cfg.setback + 2.0:
-        raise ValueError(f"SceneConfig.block_size={cfg.block_size} leaves no room for lots "
-                         f"with setback={cfg.setback}")
-    if not 0.0 < cfg.min_building_height <= cfg.max_building_height:
-        raise ValueError("SceneConfig.min_building_height/max_building_height: need "
-                         f"0 < {cfg.min_building_height} <= {cfg.max_building_height}")
-    if not 0.0 <= cfg.landmark_distractor_frac <= 1.0:
-        raise ValueError("SceneConfig.landmark_distractor_frac must lie in [0, 1], got "
-                         f"{cfg.landmark_distractor_frac}")
-    if not 0.0 <= cfg.empty_lot_frac < 1.0:
-        raise ValueError(f"SceneConfig.empty_lot_frac must lie in [0, 1), got "
-                         f"{cfg.empty_lot_frac}")
-    return cfg
-
-
 def intersections(cfg: SceneConfig) -> np.ndarray:
     """Intersection coordinates ``[(grid+1)², 2]``; row i·(grid+1) + j is (i·pitch, j·pitch)."""
     n = cfg.grid + 1
@@ -144,7 +116,6 @@ def generate_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
     Returns a Scene with center/half ``[S, 3]``, category/color ``[S]`` int32,
     valid ``[S]`` bool, S = cfg.num_objects; layout in the module docstring.
     """
-    validate_scene_config(cfg)
     num_l, lots = cfg.num_landmarks, 4 * cfg.grid**2
     num_b = min(cfg.num_objects - num_l, lots - num_l)
     num_pad = cfg.num_objects - num_l - num_b

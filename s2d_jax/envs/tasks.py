@@ -39,13 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.configs import EnvConfig, TaskConfig, validate_env_config
+from s2d_jax.configs import SPLITS, EnvConfig
 from s2d_jax.envs import actions, language, metrics
 from s2d_jax.envs import scene as scene_lib
 from s2d_jax.envs.types import Episode, Scene
 
 NUM_CANDIDATES = 8
-SPLITS = ("train", "val_seen", "val_unseen", "test")
+MAX_ROUNDS = 16  # rounds of NUM_CANDIDATES candidates before an episode is flagged invalid
 _SCENE_BASE = {"train": 0, "val_seen": 0, "val_unseen": 1_000_000, "test": 2_000_000}
 _STREAM = {"train": 0, "val_seen": 1, "val_unseen": 2, "test": 3}
 _SCENE_ROOT, _EPISODE_ROOT = 7_001, 7_002
@@ -71,30 +71,6 @@ def motion(preset: str) -> dict:
     fwd = [(float(tab[a, 0]), a) for a in range(len(tab)) if tab[a, 0] > 0 and tab[a, 1] == 0]
     return dict(turn=float(abs(tab[2, 3])), vstep=float(tab[4, 2]), side=float(tab[6, 1]),
                 fwd=tuple(sorted(fwd, reverse=True)))
-
-
-def validate_task_config(env_cfg: EnvConfig) -> EnvConfig:
-    """One clear ``ValueError`` naming the bad ``TaskConfig`` field."""
-    validate_env_config(env_cfg)
-    t: TaskConfig = env_cfg.task
-    if not 1 <= t.min_subgoals <= t.max_subgoals:
-        raise ValueError(f"TaskConfig.min_subgoals/max_subgoals: need 1 <= {t.min_subgoals} "
-                         f"<= {t.max_subgoals}")
-    if not 0.0 < t.altitude_min <= t.altitude_max:
-        raise ValueError(f"TaskConfig.altitude_min/altitude_max: need 0 < {t.altitude_min} "
-                         f"<= {t.altitude_max}")
-    if t.goal_height_above <= env_cfg.collision_margin + 2.0:
-        raise ValueError(f"TaskConfig.goal_height_above={t.goal_height_above} must exceed "
-                         f"collision_margin + 2 m")
-    if t.min_start_goal < env_cfg.success_radius:
-        raise ValueError(f"TaskConfig.min_start_goal={t.min_start_goal} must be >= "
-                         f"success_radius={env_cfg.success_radius}")
-    if t.max_tokens < 16 or t.max_ref_len < 8:
-        raise ValueError(f"TaskConfig.max_tokens={t.max_tokens} (>= 16) / max_ref_len="
-                         f"{t.max_ref_len} (>= 8) too small")
-    if t.num_train_scenes < 1 or t.num_eval_scenes < 1:
-        raise ValueError("TaskConfig.num_train_scenes/num_eval_scenes must be >= 1")
-    return env_cfg
 
 
 def _cross(a, b):
@@ -295,18 +271,43 @@ def _split_scenes(split: str, env_cfg: EnvConfig) -> tuple[int, int]:
     return _SCENE_BASE[split], n
 
 
-def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene | None = None):
-    """:func:`sample_episode` plus whether any of the candidates was valid (bool [])."""
-    validate_task_config(env_cfg)
-    if scene is None:  # a training scene: never a val_unseen / test one
-        key, key_scene = jax.random.split(key)
-        scene = scene_from_seed(jax.random.randint(key_scene, (), 0, env_cfg.task.num_train_scenes),
-                                env_cfg)
+def _draw(key, scene: Scene, env_cfg: EnvConfig):
+    """One round: NUM_CANDIDATES candidates from ``key``; the first valid one and whether
+    any was valid."""
     u = jax.random.uniform(key, (NUM_CANDIDATES, num_uniforms(env_cfg)), minval=1e-6,
                            maxval=1.0 - 1e-6)
     eps, ok = jax.vmap(lambda ui: _candidate(ui, scene, env_cfg))(u)
     pick = jnp.argmax(ok)
     return jax.tree.map(lambda x: x[pick], eps), jnp.any(ok)
+
+
+def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene | None = None):
+    """:func:`sample_episode` plus whether its route is valid (bool []).
+
+    Round r draws NUM_CANDIDATES candidates from ``fold_in(key, r)`` (round 0 from ``key``
+    itself) and keeps the first valid one; rounds repeat, up to MAX_ROUNDS, while none is.
+    A route still invalid after that is returned flagged ``False``: the trainer masks such
+    an episode out of every loss and :func:`make_split` refuses it, so no flagged episode is
+    ever trained on or evaluated. (Measured on the default presets: no round-0 draw of
+    1,024 episodes of each openfly split and 512 of each aerialvln split was invalid.)
+    """
+    if scene is None:  # a training scene: never a val_unseen / test one
+        key, key_scene = jax.random.split(key)
+        scene = scene_from_seed(jax.random.randint(key_scene, (), 0, env_cfg.task.num_train_scenes),
+                                env_cfg)
+    # The loop body holds the only trace of the candidate sampler (one copy in the program).
+    shapes = jax.eval_shape(lambda k, s: _draw(k, s, env_cfg), key, scene)
+    empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    def body(carry):
+        r, _, _ = carry
+        k = jnp.where(r == 0, key, jax.random.fold_in(key, r))
+        ep, ok = _draw(k, scene, env_cfg)
+        return r + 1, ep, ok
+
+    cond = lambda carry: (~carry[2]) & (carry[0] < MAX_ROUNDS)
+    _, ep, ok = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), *empty))
+    return ep, ok
 
 
 def sample_episode(key: jax.Array, env_cfg: EnvConfig, scene: Scene | None = None) -> Episode:
@@ -326,7 +327,6 @@ def _scene_fn(env_cfg: EnvConfig):
 
 def sample_episodes(keys, scenes: Scene, env_cfg: EnvConfig):
     """Batched :func:`sample_episode_and_valid` over keys [B] and scenes [B] (cached jit)."""
-    validate_task_config(env_cfg)
     return _batched(env_cfg)(scenes, keys)
 
 
@@ -343,23 +343,30 @@ def split_keys(split: str, num_episodes: int, env_cfg: EnvConfig):
 
 def make_split(split: str, num_episodes: int, env_cfg: EnvConfig, with_valid: bool = False):
     """The split's fixed episodes, batched (leading axis B = num_episodes); with
-    ``with_valid`` also [B] bool, whether a valid candidate route was found."""
-    validate_task_config(env_cfg)
+    ``with_valid`` also [B] bool (all True: an episode without a valid route after
+    MAX_ROUNDS rounds of candidates stops with one error naming the split and episode)."""
     seeds, keys = split_keys(split, num_episodes, env_cfg)
     # Each distinct scene is generated once (unbatched), then gathered per episode.
     uniq, inv = np.unique(np.asarray(seeds), return_inverse=True)
     scenes = [_scene_fn(env_cfg)(jnp.asarray(sd, jnp.int32)) for sd in uniq]
     scenes = jax.tree.map(lambda *xs: jnp.stack(xs)[jnp.asarray(inv)], *scenes)
     eps, ok = sample_episodes(keys, scenes, env_cfg)
+    bad = np.flatnonzero(~np.asarray(ok))
+    if bad.size:
+        raise ValueError(f"split {split!r}: episode(s) {bad[:8].tolist()} (scene seeds "
+                         f"{np.asarray(seeds)[bad[:8]].tolist()}) have no valid route after "
+                         f"{MAX_ROUNDS} x {NUM_CANDIDATES} candidates; the task config "
+                         "(TaskConfig, max_steps) leaves these scenes no route")
     return (eps, ok) if with_valid else eps
 
 
-def sample_split_episodes(key, split: str, num_episodes: int, env_cfg: EnvConfig) -> Episode:
-    """Random episodes [B] on the split's scenes (jittable; fresh routes from ``key``)."""
+def sample_split_episodes(key, split: str, num_episodes: int, env_cfg: EnvConfig):
+    """Random episodes [B] on the split's scenes and their validity [B] bool (jittable;
+    fresh routes from ``key``; see :func:`sample_episode_and_valid`)."""
     base, n_scenes = _split_scenes(split, env_cfg)
     k_scene, k_ep = jax.random.split(key)
     seeds = base + jax.random.randint(k_scene, (num_episodes,), 0, n_scenes)
-    fn = lambda s, k: sample_episode(k, env_cfg, scene_from_seed(s, env_cfg))
+    fn = lambda s, k: sample_episode_and_valid(k, env_cfg, scene_from_seed(s, env_cfg))
     return jax.vmap(fn)(seeds, jax.random.split(k_ep, num_episodes))
 
 

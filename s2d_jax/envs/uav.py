@@ -37,9 +37,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from s2d_jax.configs import UAVConfig
+from s2d_jax.configs import GRAVITY, UAVConfig, loop_radius  # noqa: F401
 
-GRAVITY = 9.81
 POS_TOL = 0.5  # m
 YAW_TOL = math.radians(3.0)
 SPEED_TOL = 0.5  # m/s
@@ -54,34 +53,6 @@ def kinematic_fly(pose: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
     return target
 
 
-def loop_radius(freq: float, damping: float, dt: float) -> float:
-    """Spectral radius of a PD-controlled double integrator under MuJoCo's
-    semi-implicit Euler step (ω' = ω + dt·α(θ, ω), θ' = θ + dt·ω'); < 1 is stable."""
-    a = freq * dt
-    step = np.array([[1 - 2 * damping * a, -freq * a], [dt * (1 - 2 * damping * a), 1 - a * a]])
-    return float(np.max(np.abs(np.linalg.eigvals(step))))
-
-
-def _check(cfg: UAVConfig) -> None:
-    for name in ("mass", "arm", "physics_dt", "yaw_torque_coeff", "max_thrust", "max_speed",
-                 "inertia_xy", "inertia_z", "pos_gain", "max_accel", "vel_gain", "att_freq",
-                 "yaw_freq", "att_damping"):
-        if not getattr(cfg, name) > 0:
-            raise ValueError(f"UAVConfig.{name} must be positive, got {getattr(cfg, name)}")
-    if cfg.substeps < 1:
-        raise ValueError(f"UAVConfig.substeps must be >= 1, got {cfg.substeps}")
-    if not 0.0 < cfg.max_tilt_deg < 80.0:
-        raise ValueError(f"UAVConfig.max_tilt_deg must lie in (0, 80), got {cfg.max_tilt_deg}")
-    for name in ("att_freq", "yaw_freq"):
-        if loop_radius(getattr(cfg, name), cfg.att_damping, cfg.physics_dt) > 0.95:
-            raise ValueError(f"UAVConfig.{name}={getattr(cfg, name)} rad/s with att_damping="
-                             f"{cfg.att_damping} is (nearly) unstable at physics_dt="
-                             f"{cfg.physics_dt} s; lower it or the timestep")
-    if 4.0 * cfg.max_thrust <= 1.2 * cfg.mass * GRAVITY:
-        raise ValueError(f"UAVConfig.max_thrust={cfg.max_thrust} N per rotor cannot lift "
-                         f"mass={cfg.mass} kg with margin")
-
-
 def _rotor_xy(cfg: UAVConfig) -> np.ndarray:
     """[4, 2] rotor positions of the X frame (45°, 135°, 225°, 315°)."""
     ang = np.deg2rad([45.0, 135.0, 225.0, 315.0])
@@ -90,7 +61,6 @@ def _rotor_xy(cfg: UAVConfig) -> np.ndarray:
 
 def quadrotor_xml(cfg: UAVConfig) -> str:
     """MJCF of the quadrotor described by ``cfg`` (no contacts, Euler, dt = physics_dt)."""
-    _check(cfg)
     sites, motors = [], []
     for i, ((x, y), s) in enumerate(zip(_rotor_xy(cfg), _SPIN, strict=True)):
         sites.append(f'<site name="rotor{i}" pos="{x:.6f} {y:.6f} 0.02" size="0.05"/>'

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from s2d_jax.configs import EnvConfig, ModelConfig, validate_env_config
+from s2d_jax.configs import EnvConfig, ModelConfig, check_model_env
 from s2d_jax.envs import actions
 from s2d_jax.envs.types import Observation
 from s2d_jax.models import dta as dta_lib
@@ -45,36 +45,6 @@ class PolicyCarry:
     graph: topo.GraphState
     loc_ring: jax.Array
     t: jax.Array
-
-
-def validate_model_config(c: ModelConfig, env: EnvConfig) -> None:
-    """Raise one ``ValueError`` naming the offending ModelConfig field."""
-    validate_env_config(env)
-    checks = [
-        (c.compute_dtype in DTYPES, "compute_dtype", f"one of {tuple(DTYPES)}"),
-        (c.d_h > 0 and c.d_h % c.num_heads == 0, "d_h", "positive, divisible by num_heads"),
-        (c.num_heads > 0, "num_heads", "positive"),
-        (c.lm_dim > 0 and c.lm_dim % c.num_heads == 0, "lm_dim",
-         "positive, divisible by num_heads"),
-        (c.history >= 1, "history", ">= 1"),
-        (1 <= c.key_frames <= c.history, "key_frames", "in [1, history]"),
-        (c.max_nodes >= 2, "max_nodes", ">= 2"),
-        (c.node_spacing > 0, "node_spacing", "> 0"),
-        (c.stagnation_window >= 1, "stagnation_window", ">= 1"),
-        (0.0 <= c.frontier_bearing_deg < env.camera.fov_deg / 2, "frontier_bearing_deg",
-         f"in [0, fov_deg / 2 = {env.camera.fov_deg / 2})"),
-        (c.decoder_layers >= 1 and c.text_layers >= 0 and c.lm_layers >= 0,
-         "decoder_layers/text_layers/lm_layers", "decoder_layers >= 1, others >= 0"),
-        (c.cnn_width >= 1 and c.vocab_size >= 1, "cnn_width/vocab_size", ">= 1"),
-        (c.loc_eps > 0, "loc_eps", "> 0"),
-    ]
-    need = dta_lib.prompt_length(c.key_frames, env.perception.m_max)
-    checks.append((c.prompt_len >= need, "prompt_len",
-                   f">= {need} (2 + key_frames * (6 + 3 * perception.m_max))"))
-    for ok, name, want in checks:
-        if not ok:
-            got = ", ".join(f"{n}={getattr(c, n)!r}" for n in name.split("/"))
-            raise ValueError(f"ModelConfig.{name} must be {want}; got {got}")
 
 
 class S2DNet(nn.Module):
@@ -219,7 +189,7 @@ class S2DPolicy:
 
 
 def make_policy(model_cfg: ModelConfig, env_cfg: EnvConfig) -> S2DPolicy:
-    validate_model_config(model_cfg, env_cfg)
+    check_model_env(model_cfg, env_cfg)  # the rules that tie the model to the env
     return S2DPolicy(model_cfg, env_cfg)
 
 

@@ -259,19 +259,6 @@ def make_clip_batch(key, env_cfg: EnvConfig, batch: int, min_pixels: int = 4,
     return _views(key, env_cfg, batch, min_pixels, split)[:3]
 
 
-def check_clip_config(cfg: ClipConfig) -> None:
-    """One clear ValueError naming the first bad ``ClipConfig`` field."""
-    for name in ("steps", "batch"):
-        if getattr(cfg, name) < (2 if name == "batch" else 1):
-            raise ValueError(f"ClipConfig.{name}={getattr(cfg, name)} is too small")
-    for name in ("lr", "temperature"):
-        if not getattr(cfg, name) > 0.0:
-            raise ValueError(f"ClipConfig.{name} must be positive, got {getattr(cfg, name)}")
-    if cfg.compute_dtype not in DTYPES:
-        raise ValueError(f"ClipConfig.compute_dtype={cfg.compute_dtype!r} must be one of "
-                         f"{tuple(DTYPES)}")
-
-
 def train_clip(key, env_cfg: EnvConfig, clip_cfg: ClipConfig):
     """Contrastive pre-training of ψ_I, ψ_T with Adam on fresh rendered batches.
 
@@ -281,7 +268,6 @@ def train_clip(key, env_cfg: EnvConfig, clip_cfg: ClipConfig):
     Returns (params, metrics) with "clip/loss" (mean of the last 10 steps),
     "clip/loss_first", "clip/acc_i2t" (in-batch, last 10 steps) and "clip/train_s".
     """
-    check_clip_config(clip_cfg)
     vocab = language.default_vocabulary()
     k_init, k_data = jax.random.split(key)
     cam = env_cfg.camera

@@ -15,6 +15,26 @@ has ``W = window + 1`` slots: observation j lives in slot ``(j − 1) % W`` with
 ``step_hist = j``, so at step t it holds j ∈ [t − w, t] (observation t included, pushed
 by the previous call) and the window mask keeps only t_w ≤ j ≤ t − 1. After the term
 is computed, observation t+1 is pushed into slot ``t % W``.
+
+The semantic term (Eq. r_sem) reads λ_s cos(ψ_I(I_{t+1}), ψ_T(L)), paid at every step.
+With γ = 1 that sum grows with the episode's length: an agent that hovers beside a
+landmark the instruction names collects λ_s·cos per extra step, which over a 40–60 step
+horizon rivals λ_g and rewards delaying STOP. The default (``semantic="delta"``) pays the
+same similarity as a potential-based shaping term (Ng, Harada & Russell, 1999),
+r_sem = λ_s (cos_{t+1} − cos_t) with cos_1 of the start view: it still rewards reaching views
+that match the instruction, its episode sum telescopes to λ_s (cos_T − cos_1) whatever the
+number of steps, so hovering earns exactly nothing, and it leaves the optimal policy of the
+other terms unchanged. ``semantic="absolute"`` is the equation as written.
+
+Path compliance follows the paper's definitions exactly, and they leave two gaps that a
+policy could use; they are documented here rather than patched, so that the term is the
+paper's:
+
+* the deviation counter n^dev resets whenever d(s_{t+1}, g) ≤ d(s_t, g) + ε_d, so a turn in
+  place (d unchanged) resets it: moving away, turning, moving away never reaches n̄ = 1;
+* the revisit test needs |ẑ_{t+1} − ẑ_j| ≤ δ_h, so with δ_h = 2 m a single 3 m vertical step
+  (the OpenFly preset's up/down) is never a revisit of the cell below, while flying up and
+  back down is (the return matches the observation two steps back).
 """
 
 from __future__ import annotations
@@ -96,8 +116,15 @@ def revisit_penalty(pos_next, pos_hist, emb_next, emb_hist, age, hist_mask,
 
 
 def semantic_reward(img_emb, txt_emb, lam_s):
-    """r_sem = λ_s cos(ψ_I(I_{t+1}), ψ_T(L)); img_emb, txt_emb [E]."""
+    """r_sem = λ_s cos(ψ_I(I_{t+1}), ψ_T(L)); img_emb, txt_emb [E] (the paper's form)."""
     return lam_s * _cos(img_emb, txt_emb)
+
+
+def semantic_delta_reward(img_emb, txt_emb, cos_prev, lam_s):
+    """Length-neutral r_sem = λ_s (cos(ψ_I(I_{t+1}), ψ_T(L)) − cos_t), cos_t the previous
+    view's similarity (module docstring). Returns (reward, cos_{t+1})."""
+    c = _cos(img_emb, txt_emb)
+    return lam_s * (c - cos_prev), c
 
 
 # ----------------------------------------------------------------------------- composite
@@ -108,7 +135,8 @@ class RewardState(NamedTuple):
 
     n_dev [] int32 the counter n_t^dev; pos_hist [W, 3] estimated positions q̂_j;
     emb_hist [W, E] descriptors ψ_I(I_j); step_hist [W] int32 the 1-based step j of
-    each slot; hist_mask [W] bool slot filled.
+    each slot; hist_mask [W] bool slot filled; sem_prev [] cos(ψ_I(I_t), ψ_T(L)) of the
+    latest observation (the delta form of r_sem pays the change from it).
     """
 
     n_dev: jnp.ndarray
@@ -116,6 +144,7 @@ class RewardState(NamedTuple):
     emb_hist: jnp.ndarray
     step_hist: jnp.ndarray
     hist_mask: jnp.ndarray
+    sem_prev: jnp.ndarray
 
 
 def _check_window(window) -> int:
@@ -124,8 +153,9 @@ def _check_window(window) -> int:
     return window
 
 
-def init_reward_state(window: int, embed_dim: int, pos0, emb0) -> RewardState:
-    """State before the first action: slot 0 holds observation j = 1 (pos0 [3], emb0 [E])."""
+def init_reward_state(window: int, embed_dim: int, pos0, emb0, txt_emb) -> RewardState:
+    """State before the first action: slot 0 holds observation j = 1 (pos0 [3], emb0 [E]);
+    txt_emb [E] ψ_T(L) gives the start view's similarity cos_1."""
     slots = _check_window(window) + 1
     if not isinstance(embed_dim, int) or embed_dim < 1:
         raise ValueError(f"embed_dim must be a positive int, got {embed_dim!r}")
@@ -135,28 +165,37 @@ def init_reward_state(window: int, embed_dim: int, pos0, emb0) -> RewardState:
     emb_hist = jnp.zeros((slots, embed_dim), jnp.float32).at[0].set(emb0)
     step_hist = jnp.zeros((slots,), jnp.int32).at[0].set(1)
     hist_mask = jnp.zeros((slots,), bool).at[0].set(True)
-    return RewardState(jnp.zeros((), jnp.int32), pos_hist, emb_hist, step_hist, hist_mask)
+    chex.assert_shape(txt_emb, (embed_dim,))
+    return RewardState(jnp.zeros((), jnp.int32), pos_hist, emb_hist, step_hist, hist_mask,
+                       _cos(emb0, txt_emb).astype(jnp.float32))
 
 
 def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_next_est,
-                     emb_next, txt_emb, params: RewardParams, window: int):
+                     emb_next, txt_emb, params: RewardParams, window: int, eps_g,
+                     semantic: str = "delta"):
     """One step of the composite reward (paper Eq. r_t) and the state update.
 
     t [] int: 1-based step of the action just taken; is_stop [] bool; d_t, d_next,
     d_start [] distances d(s_t, g), d(s_{t+1}, g), d(s_1, g) (privileged, simulator
     side); pos_next_est [3] estimated position q̂_{t+1}; emb_next [E] ψ_I(I_{t+1});
-    txt_emb [E] ψ_T(L). Returns (rstate_next, terms) with scalar terms "progress",
-    "goal", "semantic", "path" (= "revisit" + "deviation") and "total".
+    txt_emb [E] ψ_T(L); eps_g [] the success radius (the paper's ε_g); ``semantic``
+    (static) "delta" or "absolute" (module docstring). Returns (rstate_next, terms) with
+    scalar terms "progress", "goal", "semantic", "path" (= "revisit" + "deviation") and
+    "total".
     """
     w = _check_window(window)
+    if semantic not in ("delta", "absolute"):
+        raise ValueError(f"semantic reward form must be 'delta' or 'absolute', got {semantic!r}")
     slots = w + 1
     chex.assert_shape(rstate.pos_hist, (slots, 3))
     p = params
     t = jnp.asarray(t, jnp.int32)
 
     r_prog = progress_reward(d_t, d_next, d_start, p.lam_p, p.eps_n)
-    r_goal = goal_reward(is_stop, d_next, p.eps_g, p.lam_g)
-    r_sem = semantic_reward(emb_next, txt_emb, p.lam_s)
+    r_goal = goal_reward(is_stop, d_next, eps_g, p.lam_g)
+    r_sem, cos_next = semantic_delta_reward(emb_next, txt_emb, rstate.sem_prev, p.lam_s)
+    if semantic == "absolute":
+        r_sem = p.lam_s * cos_next
 
     # Revisit window j ∈ [max(1, t − w), t − 1], age t − j ∈ [1, w].
     t_w = jnp.maximum(1, t - w)
@@ -177,6 +216,7 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
         emb_hist=rstate.emb_hist.at[slot].set(emb_next),
         step_hist=rstate.step_hist.at[slot].set(t + 1),
         hist_mask=rstate.hist_mask.at[slot].set(True),
+        sem_prev=cos_next.astype(jnp.float32),
     )
     r_path = r_rev + r_dev
     terms = {

@@ -36,8 +36,6 @@ from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import bc, clip, grpo, rewards, rollout
 
-GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and bc.stored_logits
-
 
 @struct.dataclass
 class TrainState:
@@ -105,7 +103,6 @@ def guarded_update(optimizer, state: TrainState, loss, grads) -> tuple[TrainStat
 @functools.lru_cache(maxsize=8)
 def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     """Build the trainer's pure functions for ``config`` (see module docstring)."""
-    clip.check_clip_config(config.clip)
     env = NavEnv(config.env)
     env_cfg = config.env
     policy = make_policy(config.model, env_cfg)
@@ -136,12 +133,13 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         return shard(v_reset(jax.random.split(key, n), shard(episodes), noise_b))
 
     def sample_train(key, n):
+        """n training episodes [n] and their route validity [n] bool (invalid: masked out)."""
         return tasks.sample_split_episodes(key, "train", n, env_cfg)
 
     # ------------------------------------------------------------------ init
     def init_params(key):
         key_ep, key_reset, key_pol = jax.random.split(key, 3)
-        state = reset_batch(key_reset, sample_train(key_ep, 1))
+        state = reset_batch(key_reset, sample_train(key_ep, 1)[0])
         obs = jax.tree.map(lambda x: x[0], state.obs)
         return policy.init(key_pol, obs)
 
@@ -162,7 +160,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def bc_step(state: TrainState, key):
         key_ep, key_reset, key_roll = jax.random.split(key, 3)
-        episodes = sample_train(key_ep, b_cfg.batch)
+        episodes, valid = sample_train(key_ep, b_cfg.batch)
         state0 = reset_batch(key_reset, episodes)
         if b_cfg.dagger_beta > 0.0:
             agent = rollout.policy_agent(policy, state.params, "sample",
@@ -171,8 +169,9 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
             agent = rollout.expert_agent(env_cfg.preset)
         roll = rollout.unroll(env, agent, state0, key_roll, bc_horizon)
         tr = jax.lax.stop_gradient(roll.transitions)
+        mask = tr.mask & valid[None, :]  # an episode without a valid route teaches nothing
         (loss, m), grads = jax.value_and_grad(
-            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, tr.mask), has_aux=True
+            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask), has_aux=True
         )(state.params)
         state, ok = guarded_update(bc_opt, state, loss, grads)
         state = state.replace(step=state.step + 1)
@@ -188,8 +187,10 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
                           clip_params=copy(clip_params))
 
     def reward_hook(clip_params, txt_emb, rparams):
-        step_terms = jax.vmap(rewards.composite_reward,
-                              in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None))
+        step_terms = jax.vmap(
+            functools.partial(rewards.composite_reward, window=config.reward_window,
+                              eps_g=env_cfg.success_radius, semantic=config.semantic_reward),
+            in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
 
         def hook(rstate, state, act, next_state):
             emb_next = encode_views(clip_params, next_state.obs.rgb)
@@ -197,7 +198,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
             rstate_new, terms = step_terms(
                 rstate, t, act.action == 0, state.info["dist"], next_state.info["dist"],
                 state.info["d_start"], next_state.obs.pose_est[:, :3], emb_next, txt_emb,
-                rparams, config.reward_window)
+                rparams)
             live = state.done < 0.5
             rstate_new = jax.tree.map(
                 lambda a, b: jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
@@ -209,14 +210,15 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     def grpo_prepare(params, clip_params, key, g):
         """Sample G episodes, repeat each M times, reset, initial reward state."""
         key_ep, key_reset = jax.random.split(key)
-        episodes = rollout.repeat_episodes(sample_train(key_ep, g), g_cfg.group_size)
+        episodes, valid = jax.tree.map(lambda x: rollout.repeat_episodes(x, g_cfg.group_size),
+                                       sample_train(key_ep, g))
         state0 = reset_batch(key_reset, episodes)
         txt_emb = jax.vmap(clip.encode_text, in_axes=(None, 0, 0))(
             clip_params, episodes.tokens, episodes.token_mask)
         emb0 = encode_views(clip_params, state0.obs.rgb)
-        rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0))(
-            config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0)
-        return state0, shard(rstate0), txt_emb
+        rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0, 0))(
+            config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0, txt_emb)
+        return state0, shard(rstate0), txt_emb, valid
 
     def grpo_parts(params, ref_params, clip_params, txt_emb):
         hook = reward_hook(clip_params, txt_emb, config.reward)
@@ -226,19 +228,25 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def grpo_rollout(params, ref_params, clip_params, key, g):
         key_prep, key_roll = jax.random.split(key)
-        state0, rstate0, txt_emb = grpo_prepare(params, clip_params, key_prep, g)
+        state0, rstate0, txt_emb, valid = grpo_prepare(params, clip_params, key_prep, g)
         agent, hook = grpo_parts(params, ref_params, clip_params, txt_emb)
-        return rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0)
+        roll = rollout.unroll(env, agent, state0, key_roll, grpo_horizon, hook, rstate0)
+        return mask_invalid(roll, valid)
+
+    def mask_invalid(roll, valid):
+        """Steps of an episode without a valid route are masked out of returns and losses."""
+        return roll._replace(transitions=roll.transitions._replace(
+            mask=roll.transitions.mask & valid[None, :]))
 
     # The unfused path: the same rollout as one jitted call per time step from Python.
     @jax.jit
     def _loop_init(params, ref_params, clip_params, key):
         key_prep, key_roll = jax.random.split(key)
-        state0, rstate0, txt_emb = grpo_prepare(params, clip_params, key_prep,
-                                                g_cfg.episodes_per_iter)
+        state0, rstate0, txt_emb, valid = grpo_prepare(params, clip_params, key_prep,
+                                                       g_cfg.episodes_per_iter)
         agent, _ = grpo_parts(params, ref_params, clip_params, txt_emb)
         keys = jax.random.split(key_roll, grpo_horizon)
-        return (agent.init(state0), rstate0, state0), txt_emb, keys
+        return (agent.init(state0), rstate0, state0), txt_emb, keys, valid
 
     @jax.jit
     def _loop_step(params, ref_params, clip_params, txt_emb, carry, key_t):
@@ -247,12 +255,13 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def grpo_collect_loop(state: TrainState, key) -> rollout.Rollout:
         p, r, c = state.params, state.ref_params, state.clip_params
-        carry, txt_emb, keys = _loop_init(p, r, c, jax.random.fold_in(key, 0))
+        carry, txt_emb, keys, valid = _loop_init(p, r, c, jax.random.fold_in(key, 0))
         state0, trs = carry[2], []
         for t in range(grpo_horizon):
             carry, tr = _loop_step(p, r, c, txt_emb, carry, keys[t])
             trs.append(tr)
-        return rollout.finish(state0, carry, jax.tree.map(lambda *x: jnp.stack(x), *trs))
+        roll = rollout.finish(state0, carry, jax.tree.map(lambda *x: jnp.stack(x), *trs))
+        return mask_invalid(roll, valid)
 
     def to_groups(x, g):
         """[T, G·M, ...] -> [G, M, T, ...]."""
@@ -315,10 +324,18 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         live = tr.mask.astype(jnp.float32)
         for name, v in tr.extras.items():
             out[f"reward/{name}"] = jnp.mean(jnp.sum(v * live, axis=0))
-        final_dist = roll.final_state.info["dist"]
-        success = roll.final_state.info["stopped"] & (final_dist <= env_cfg.success_radius)
+        # train/sr is the benchmark's SR (the protocol's final-position test, STOP or not),
+        # computed by the same function evaluation uses; train/stop_in_goal is what r_goal
+        # pays for: STOP executed within the success radius.
+        ep = roll.final_state.info["episode"]
+        per = jax.vmap(lambda p, n, gl: env_metrics.episode_metrics(
+            p, n, gl, protocol=env_cfg.protocol, success_radius=env_cfg.success_radius))(
+            rollout.positions(roll), roll.num_steps, ep.goal)
+        stop_in_goal = roll.final_state.info["stopped"] & (
+            roll.final_state.info["dist"] <= env_cfg.success_radius)
         out.update({"train/return": jnp.mean(returns), "train/return_std": jnp.std(returns),
-                    "train/sr": 100.0 * jnp.mean(success.astype(jnp.float32)),
+                    "train/sr": 100.0 * jnp.mean(per["success"]),
+                    "train/stop_in_goal": 100.0 * jnp.mean(stop_in_goal.astype(jnp.float32)),
                     "train/episode_len": jnp.mean(live.sum(0)),
                     "train/adv_abs": jnp.mean(jnp.abs(adv)),
                     "train/skipped": state.skipped.astype(jnp.float32)})
@@ -332,7 +349,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
         path = rollout.positions(roll)
         per = jax.vmap(lambda p, n, gl, r, rl: env_metrics.episode_metrics(
-            p, n, gl, r, rl, protocol=env_cfg.protocol))(
+            p, n, gl, r, rl, protocol=env_cfg.protocol,
+            success_radius=env_cfg.success_radius))(
             path, roll.num_steps, episodes.goal, episodes.reference, episodes.reference_len)
         per = dict(per, steps=roll.num_steps.astype(jnp.float32),
                    collisions=roll.final_state.info["collisions"].astype(jnp.float32))
@@ -360,11 +378,6 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         """``evaluate`` plus the greedy rollout itself (paths, frames, policy internals)."""
         return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key)
 
-    if g_cfg.replay not in GRPO_REPLAYS:
-        raise ValueError(f"grpo.replay={g_cfg.replay!r}: expected one of {GRPO_REPLAYS}")
-    if g_cfg.episodes_per_iter % g_cfg.minibatches:
-        raise ValueError(f"grpo.episodes_per_iter={g_cfg.episodes_per_iter} must be divisible "
-                         f"by grpo.minibatches={g_cfg.minibatches}")
     return Trainer(env=env, policy=policy, init_params=jax.jit(init_params), bc_init=bc_init,
                    bc_step=jax.jit(bc_step, donate_argnums=0), grpo_init=grpo_init,
                    grpo_step=jax.jit(grpo_step, donate_argnums=0), grpo_collect=grpo_collect,
