@@ -60,7 +60,9 @@ def test_final_distance_exactly_20(batched):
     assert av["success"] == 1.0 and av["oracle_success"] == 1.0  # <= 20
     # aerialvln SPL = 1 * |goal - start| / (1e-3 + 100) = 120 / 100.001
     assert av["spl"] == pytest.approx(120.0 / 100.001, rel=1e-6)
-    assert of["spl"] == 0.0
+    # clipped: 1 * 120 / max(100, 120) = 1
+    assert av["spl_clipped"] == pytest.approx(1.0)
+    assert of["spl"] == 0.0 and of["spl_clipped"] == 0.0
 
 
 def test_oracle_pass_through(batched):
@@ -70,6 +72,7 @@ def test_oracle_pass_through(batched):
     m = run1(batched, "openfly", pos, 2, [50, 0, 0])
     assert m["ne"] == pytest.approx(60.0)
     assert m["oracle_success"] == 1.0 and m["success"] == 0.0 and m["spl"] == 0.0
+    assert m["spl_clipped"] == 0.0
 
 
 def test_oracle_ignores_start_and_padding(batched):
@@ -85,6 +88,7 @@ def test_oracle_ignores_start_and_padding(batched):
     assert m0["success"] == 1.0 and m0["oracle_success"] == 1.0
     # SPL with no path: 1 * 5 / 1e-3 (no clipping, as OpenFly)
     assert m0["spl"] == pytest.approx(5.0 / 1e-3, rel=1e-5)
+    assert m0["spl_clipped"] == pytest.approx(1.0)  # 5 / max(0, 5)
 
 
 def test_spl_three_steps(batched):
@@ -96,6 +100,34 @@ def test_spl_three_steps(batched):
     assert m["ne"] == pytest.approx(2.0)
     assert m["success"] == 1.0
     assert m["spl"] == pytest.approx(np.sqrt(200.0) / 22.001, rel=1e-6)
+
+
+def test_spl_above_one_where_clipped_is_one(batched):
+    # Straight flight towards goal (100,0,0), stopping at (85,0,0): NE = 15 < 20 -> success.
+    # path p = 85, straight line l = 100 (the success radius let it stop 15 m early).
+    # OpenFly: SPL = 100 / (1e-3 + 85) = 1.1764567 > 1; clipped: 100 / max(85, 100) = 1.
+    m = run1(batched, "openfly", [[0, 0, 0], [85, 0, 0]], 1, [100, 0, 0])
+    assert m["success"] == 1.0
+    assert m["spl"] == pytest.approx(100.0 / 85.001, rel=1e-6) and m["spl"] > 1.0
+    assert m["spl_clipped"] == pytest.approx(1.0)
+    # Start at the goal, no action: p = l = 0 -> OpenFly 0 / 1e-3 = 0; clipped S = 1.
+    m = run1(batched, "openfly", [[7, 7, 7]], 0, [7, 7, 7])
+    assert m["success"] == 1.0 and m["spl"] == 0.0 and m["spl_clipped"] == 1.0
+
+
+def test_spl_clipped_agrees_when_path_is_longer(batched):
+    # The three-step path above: p = 5 + 12 + 5 = 22 > l = sqrt(200) = 14.1421356.
+    # clipped = 14.1421356 / max(22, 14.14) = 0.6428243; OpenFly 14.1421356 / 22.001 =
+    # 0.6427931: the same up to the 1e-3 in the denominator (relative 1e-3 / 22 = 4.5e-5).
+    pos = [[0, 0, 0], [3, 4, 0], [3, 4, 12], [6, 8, 12]]
+    for protocol in ("openfly", "aerialvln"):
+        m = run1(batched, protocol, pos, 3, [6, 8, 10])
+        assert m["success"] == 1.0
+        assert m["spl_clipped"] == pytest.approx(np.sqrt(200.0) / 22.0, rel=1e-6)
+        assert m["spl"] == pytest.approx(m["spl_clipped"], rel=5e-5)
+    # A failed episode: both 0 (pass-through path, final NE 60).
+    m = run1(batched, "openfly", [[0, 0, 0], [50, 5, 0], [50, 60, 0]], 2, [50, 0, 0])
+    assert m["spl"] == 0.0 and m["spl_clipped"] == 0.0
 
 
 def test_aerialvln_ne_ignores_z(batched):
@@ -158,13 +190,15 @@ def test_vmap_jit_batch_and_aggregate():
     goals = jnp.array([[6, 8, 10], [50, 0, 0]], jnp.float32)
     f = jax.jit(jax.vmap(lambda p, n, g: metrics.episode_metrics(p, n, g)))
     out = f(jnp.asarray(pos), jnp.array([3, 2]), goals)
-    assert set(out) == {"ne", "success", "oracle_success", "spl"}
+    assert set(out) == {"ne", "success", "oracle_success", "spl", "spl_clipped"}
     np.testing.assert_allclose(out["ne"], [2.0, 60.0], rtol=1e-6)
     agg = jax.jit(metrics.aggregate)(out)
     assert float(agg["ne"]) == pytest.approx(31.0)  # (2 + 60) / 2
     assert float(agg["sr"]) == pytest.approx(50.0)
     assert float(agg["osr"]) == pytest.approx(100.0)
     assert float(agg["spl"]) == pytest.approx(50.0 * np.sqrt(200.0) / 22.001, rel=1e-5)
+    # (0.6428243 + 0) / 2 in percent
+    assert float(agg["spl_clipped"]) == pytest.approx(50.0 * np.sqrt(200.0) / 22.0, rel=1e-5)
     s = metrics.summarize(out, mask=np.array([1.0, 0.0]))  # only episode A
     assert s["episodes"] == 1 and s["sr"] == pytest.approx(100.0) and s["ne"] == pytest.approx(2.0)
 

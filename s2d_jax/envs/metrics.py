@@ -10,9 +10,10 @@ Conventions shared by both protocols:
 * The *visited* positions are rows 1..num_steps, plus the final row
   ``num_steps`` itself; with ``num_steps = 0`` the only visited position is the
   start. Oracle success is therefore never below success.
-* SPL = success × ‖goal − start‖₃ / (1e-3 + Σᵢ ‖pᵢ − pᵢ₋₁‖₃): OpenFly's formula
-  (summed length starting at 1e-3, no max(path, shortest) clipping), used with
-  3-D lengths for AerialVLN too, whose own code reports no SPL.
+* Two SPLs, both with ℓ = ‖goal − start‖₃ and p = Σᵢ ‖pᵢ − pᵢ₋₁‖₃ for both
+  protocols (AerialVLN's own code reports no SPL): ``spl`` = S · ℓ / (1e-3 + p),
+  OpenFly's formula, unclipped (it can exceed 1, see :func:`episode_metrics`), and
+  ``spl_clipped`` = S · ℓ / max(p, ℓ), the standard SPL of Anderson et al. (2018).
 
 openfly:   NE = ‖p_final − goal‖₃; success NE < r (strict); oracle: any visited
            position at 3-D distance < r.
@@ -89,8 +90,17 @@ def episode_metrics(positions: jnp.ndarray, num_steps: jnp.ndarray, goal: jnp.nd
     positions [T+1, 3]; num_steps [] int (actions taken, clipped to [0, T]);
     goal [3]; reference [R, 3] padded with ``reference_len`` [] valid rows;
     ``protocol`` static; ``success_radius`` may be traced.
-    Returns scalars "ne" (m), "success", "oracle_success", "spl" (0..1) and, with
-    a reference, "ndtw", "sdtw".
+    Returns scalars "ne" (m), "success", "oracle_success", "spl", "spl_clipped" and,
+    with a reference, "ndtw", "sdtw" (all but "ne" and "spl" in [0, 1]).
+
+    SPL, as OpenFly computes it (FORMATS.md): "spl" = success × straight-line
+    start–goal distance / summed step lengths, the sum starting at 1e-3, no
+    clipping. It can exceed 1: when the path is shorter than the straight line
+    (the success radius lets the agent stop early, up to r short of the goal) and
+    when the agent barely moves (start within r of the goal: ℓ / 1e-3).
+    "spl_clipped" is the standard SPL of Anderson et al. (2018), success × ℓ /
+    max(p, ℓ), in [0, 1] (success when p = ℓ = 0); the two agree whenever p ≥ ℓ
+    up to the 1e-3.
     """
     _check_protocol(protocol)
     chex.assert_shape(positions, (None, 3))
@@ -114,10 +124,13 @@ def episode_metrics(positions: jnp.ndarray, num_steps: jnp.ndarray, goal: jnp.nd
     oracle = jnp.any(within & visited).astype(jnp.float32)
 
     steps = jnp.linalg.norm(positions[1:] - positions[:-1], axis=-1)  # [T]
-    path_len = SPL_LENGTH_EPS + jnp.sum(jnp.where(idx[1:] <= n, steps, 0.0))
+    walked = jnp.sum(jnp.where(idx[1:] <= n, steps, 0.0))
     shortest = jnp.linalg.norm(goal - positions[0])
+    longest = jnp.maximum(walked, shortest)
+    clipped = jnp.where(longest > 0, shortest / jnp.where(longest > 0, longest, 1.0), 1.0)
     out = {"ne": ne, "success": success, "oracle_success": oracle,
-           "spl": success * shortest / path_len}
+           "spl": success * shortest / (SPL_LENGTH_EPS + walked),
+           "spl_clipped": success * clipped}
     if reference is not None:
         reference = jnp.asarray(reference, jnp.float32)
         ref_len = jnp.clip(jnp.asarray(reference_len, jnp.int32), 1, reference.shape[0])
@@ -130,13 +143,15 @@ def episode_metrics(positions: jnp.ndarray, num_steps: jnp.ndarray, goal: jnp.nd
 
 # keys of the aggregated report: name -> (per-episode key, scale)
 _REPORT = {"ne": ("ne", 1.0), "sr": ("success", 100.0), "osr": ("oracle_success", 100.0),
-           "spl": ("spl", 100.0), "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0),
+           "spl": ("spl", 100.0), "spl_clipped": ("spl_clipped", 100.0),
+           "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0),
            # Episode statistics the evaluation adds beside the benchmark metrics.
            "steps": ("steps", 1.0), "collisions": ("collisions", 1.0)}
 
 
 def aggregate(metrics_batch: dict, mask: jnp.ndarray | None = None) -> dict:
-    """Batch means: "ne" in metres; "sr", "osr", "spl", "ndtw", "sdtw" in percent.
+    """Batch means: "ne" in metres; "sr", "osr", "spl", "spl_clipped", "ndtw", "sdtw" in
+    percent ("spl" is OpenFly's unclipped SPL and may exceed 100, see :func:`episode_metrics`).
 
     metrics_batch: dict of [B] arrays from a vmapped :func:`episode_metrics`;
     mask [B] optional episode weights (e.g. the valid episodes of a padded batch).
