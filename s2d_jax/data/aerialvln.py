@@ -44,7 +44,8 @@ def ned_quat_to_zup_yaw(q) -> float:
 class AerialVLNRecord:
     """One AerialVLN episode in the z-up frame. start_pose [4]; goal [3];
     reference [R, 3]; actions [T] int32; tokens/token_mask [max_tokens].
-    ``key`` (= str(episode_id)) names it in predictions."""
+    ``key`` (= str(episode_id)) names it in predictions; ``scene`` (= scene_id) is the
+    scene it is grouped by, as :class:`~s2d_jax.data.openfly.OpenFlyRecord`'s."""
 
     key: str
     index: int
@@ -58,6 +59,7 @@ class AerialVLNRecord:
     actions: np.ndarray
     tokens: np.ndarray
     token_mask: np.ndarray
+    scene: str
 
 
 def _vector(value, n: int, field: str, path, index) -> np.ndarray:
@@ -88,7 +90,7 @@ def _parse(ep, path, index: int):
     if not isinstance(instr.get("instruction_text"), str):
         fail(path, index, "instruction", "missing string 'instruction_text'")
     yaw = ned_quat_to_zup_yaw(quat)
-    return dict(key=ids["episode_id"], index=index, **ids,
+    return dict(key=ids["episode_id"], index=index, **ids, scene=ids["scene_id"],
                 instruction=instr["instruction_text"],
                 start_pose=np.concatenate([ned_to_zup(start), [yaw]]).astype(np.float32),
                 goal=ned_to_zup(goal), reference=ned_to_zup(ref),
