@@ -98,6 +98,7 @@ def test_load_aerialvln_frames(tmp_path):
     path = _write(tmp_path, "val_unseen.json", AERIAL_EPISODES)
     (r,) = load_aerialvln(path)
     assert (r.key, r.episode_id, r.trajectory_id, r.scene_id) == ("7", "7", "t3", "2")
+    assert r.scene == "2"  # the scene_id, the grouping key of per-scene results
     # NED (x, y, z) -> z-up (x, -y, -z); east (+y NED) is -y here.
     np.testing.assert_allclose(r.start_pose[:3], [10, -20, 5])
     np.testing.assert_allclose(r.goal, [10, -40, 5])
@@ -148,6 +149,13 @@ def test_evaluate_openfly(tmp_path):
     assert agg["sr"] == pytest.approx(50.0) and agg["osr"] == pytest.approx(50.0)
     assert agg["ne"] == pytest.approx(17.0) and agg["episodes"] == 2 and agg["missing"] == 0
     assert "ndtw" not in agg
+    # One episode a scene: each scene's row is its episode's metrics in percent.
+    assert e0["scene"] == "env_airsim_16" and e1["scene"] == "env_airsim_18"
+    s16, s18 = out["per_scene"]["env_airsim_16"], out["per_scene"]["env_airsim_18"]
+    assert list(out["per_scene"]) == ["env_airsim_16", "env_airsim_18"]
+    assert s16["ne"] == pytest.approx(3.0) and s16["sr"] == 100.0 and s16["episodes"] == 1
+    assert s16["spl_clipped"] == pytest.approx(100 * math.sqrt(342.0) / 21.0, rel=1e-5)
+    assert s18["ne"] == pytest.approx(31.0) and s18["sr"] == 0.0 and s18["missing"] == 0
 
 
 def test_evaluate_aerialvln_dtw(tmp_path):

@@ -31,15 +31,20 @@ def fail(path, index, field: str, problem: str):
     raise ValueError(f"{where}: field {field!r}: {problem}")
 
 
-def load_json(path):
-    """Parsed JSON of ``path`` (a clear ValueError naming the file otherwise)."""
+def load_json(path, what: str = "annotation file"):
+    """Parsed JSON of ``path`` (a clear ValueError naming the file, ``what`` it should be,
+    otherwise)."""
     try:
-        with open(os.fspath(path)) as f:
+        with open(os.fspath(path), encoding="utf-8") as f:
             return json.load(f)
     except FileNotFoundError:
-        raise ValueError(f"{path}: no such annotation file") from None
+        raise ValueError(f"{path}: no such {what}") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not valid JSON (not UTF-8 text)") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the {what} ({e.strerror})") from None
 
 
 def get(ep, field: str, path, index, kind=None):
