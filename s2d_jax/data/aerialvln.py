@@ -103,6 +103,8 @@ def load_aerialvln(path, vocab: Vocabulary | None = None,
     vocabulary built from the file's instructions when ``vocab`` is None."""
     data = load_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
-        raise ValueError(f"{path}: field 'episodes': expected {{\"episodes\": [...]}}")
+        hint = " (an OpenFly annotation list? its protocol is openfly)" if isinstance(
+            data, list) else ""
+        raise ValueError(f"{path}: field 'episodes': expected {{\"episodes\": [...]}}{hint}")
     parsed = [_parse(ep, path, i) for i, ep in enumerate(data["episodes"])]
     return tokenized_records(parsed, AerialVLNRecord, vocab, max_tokens)

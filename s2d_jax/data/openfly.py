@@ -148,7 +148,10 @@ def load_openfly(path, vocab: Vocabulary | None = None,
     instructions when ``vocab`` is None; see :func:`build_vocabulary_from_texts`)."""
     data = load_json(path)
     if not isinstance(data, list):
-        raise ValueError(f"{path}: expected a JSON list of episodes, got {type(data).__name__}")
+        hint = " (an AerialVLN file? its protocol is aerialvln)" if (
+            isinstance(data, dict) and "episodes" in data) else ""
+        raise ValueError(f"{path}: expected a JSON list of episodes, got "
+                         f"{type(data).__name__}{hint}")
     parsed = [_parse(ep, path, i) for i, ep in enumerate(data)]
     return tokenized_records(parsed, OpenFlyRecord, vocab, max_tokens)
 
