@@ -104,6 +104,11 @@ def _check_predictions(preds, pred_name: str, by_key: dict, ann_name: str,
     return out
 
 
+# Columns of the text table: (report key, header, decimals).
+_COLUMNS = (("ne", "NE", 2), ("sr", "SR", 1), ("osr", "OSR", 1), ("spl", "SPL", 1),
+            ("spl_clipped", "SPLc", 1), ("ndtw", "nDTW", 1), ("sdtw", "SDTW", 1))
+
+
 _aggregate = jax.jit(metrics.aggregate)
 
 
@@ -116,7 +121,8 @@ def _summary(rows: list[dict], missing: int) -> dict:
         batch = {k: np.pad(np.asarray([r[k] for r in rows], np.float32), (0, size - len(rows)))
                  for k in _PER_EPISODE if k in rows[0]}
         mask = np.arange(size) < len(rows)
-        out.update({k: float(v) for k, v in _aggregate(batch, mask).items()})
+        agg = _aggregate(batch, mask)
+        out = {k: float(agg[k]) for k, _, _ in _COLUMNS if k in agg} | out
     return out
 
 
@@ -169,8 +175,9 @@ def evaluate_file(predictions, annotations, protocol: str = "openfly",
             m = fn(p, len(pos) - 1, rec.goal, ref, len(rec.reference), radius)
         else:
             m = fn(p, len(pos) - 1, rec.goal, radius)
-        m = {k: float(v) for k, v in jax.device_get(m).items() if k in _PER_EPISODE}
-        per[key] = {"scene": rec.scene, "num_steps": len(pos) - 1, **m}
+        m = jax.device_get(m)
+        per[key] = {"scene": rec.scene, "num_steps": len(pos) - 1,
+                    **{k: float(m[k]) for k in _PER_EPISODE if k in m}}
 
     scenes = sorted({r.scene for r in by_key.values()}, key=scene_sort_key)
     per_scene = {}
@@ -180,3 +187,22 @@ def evaluate_file(predictions, annotations, protocol: str = "openfly",
         per_scene[scene] = _summary(rows, len(keys) - len(rows))
     return {"episodes": per, "aggregate": _summary(list(per.values()), len(by_key) - len(per)),
             "per_scene": per_scene}
+
+
+def format_table(result: dict, protocol: str) -> str:
+    """The per-scene rows and the overall row of an :func:`evaluate_file` result as an
+    aligned text table (NE in metres, the rest in percent; a scene with no prediction
+    shows "-")."""
+    agg = result["aggregate"]
+    cols = [c for c in _COLUMNS if protocol == "aerialvln" or c[0] not in ("ndtw", "sdtw")]
+    rows = list(result["per_scene"].items()) + [("overall", agg)]
+    width = max(len("scene"), *(len(s) for s, _ in rows))
+    header = f"{'scene':<{width}}  {'episodes':>8}  {'missing':>7}" + "".join(
+        f"  {h:>6}" for _, h, _ in cols)
+    lines = [header, "-" * len(header)]
+    for scene, r in rows:
+        if scene == "overall":
+            lines.append("-" * len(header))
+        vals = "".join(f"  {r[k]:>6.{d}f}" if k in r else f"  {'-':>6}" for k, _, d in cols)
+        lines.append(f"{scene:<{width}}  {r['episodes']:>8d}  {r['missing']:>7d}{vals}")
+    return "\n".join(lines)
