@@ -107,8 +107,6 @@ def _check_predictions(preds, pred_name: str, by_key: dict, ann_name: str,
 # Columns of the text table: (report key, header, decimals).
 _COLUMNS = (("ne", "NE", 2), ("sr", "SR", 1), ("osr", "OSR", 1), ("spl", "SPL", 1),
             ("spl_clipped", "SPLc", 1), ("ndtw", "nDTW", 1), ("sdtw", "SDTW", 1))
-
-
 _aggregate = jax.jit(metrics.aggregate)
 
 
@@ -139,11 +137,12 @@ def evaluate_file(predictions, annotations, protocol: str = "openfly",
          "per_scene": {scene: {...}}}
 
     Per episode, the metrics of :func:`~s2d_jax.envs.metrics.episode_metrics` (NE in
-    metres, the others in [0, 1]; "spl" is OpenFly's unclipped SPL, "spl_clipped" the
-    standard one). The aggregate and each per-scene entry hold "ne" (m), "sr", "osr",
-    "spl", "spl_clipped" (and "ndtw", "sdtw" for aerialvln) in percent, "episodes"
-    scored and "missing" (annotated, unpredicted); a scene with no prediction holds
-    only the two counts. Scenes are in natural order (:func:`scene_sort_key`).
+    metres, the others fractions: "spl" is OpenFly's unclipped SPL, which may exceed 1,
+    "spl_clipped" the standard one in [0, 1]). The aggregate and each per-scene entry
+    hold "ne" (m), "sr", "osr", "spl", "spl_clipped" (and "ndtw", "sdtw" for aerialvln)
+    in percent, "episodes" scored and "missing" (annotated, unpredicted); a scene with
+    no prediction holds only the two counts. Scenes are in natural order
+    (:func:`scene_sort_key`).
     """
     if protocol not in MAX_ACTIONS:
         raise ValueError(f"protocol: unknown protocol {protocol!r}; expected one of "
