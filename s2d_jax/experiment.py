@@ -339,10 +339,15 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
 
 
 def results_markdown(results: dict, config: TrainConfig) -> str:
-    cols = ("ne", "sr", "osr", "spl")
+    cols = ("ne", "sr", "osr", "spl", "spl_clipped")
+    names = {"spl_clipped": "SPLc"}
     lines = [f"# Results ({config.env.protocol} protocol)", "",
-             "NE in metres; SR, OSR, SPL in percent.", "",
-             "| split | method | " + " | ".join(c.upper() for c in cols) + " | episodes |",
+             "NE in metres; SR, OSR, SPL in percent. SPL is OpenFly's own formula (not "
+             "clipped; it can exceed 100 when an agent stops inside the success radius short "
+             "of the straight-line distance); SPLc is the standard SPL of Anderson et al. "
+             "(2018), success x shortest / max(path, shortest).", "",
+             "| split | method | " + " | ".join(names.get(c, c.upper()) for c in cols)
+             + " | episodes |",
              "|---|---|" + "---|" * (len(cols) + 1)]
     for split in config.eval.splits:
         if split not in results:
