@@ -261,7 +261,8 @@ def test_every_split_of_both_benchmarks_has_valid_routes(cfg, n):
 def test_invalid_routes_are_resampled_or_refused():
     """With min_start_goal = 140 m (openfly routes average 74 m start to goal) no
     first-round candidate of these 16 val_unseen episodes was valid when measured; later
-    rounds find valid routes for most; an episode still without one is flagged, and make_split refuses the split naming it."""
+    rounds find valid routes for most; an episode still without one is flagged, and
+    make_split refuses the split, naming it."""
     cfg = dataclasses.replace(OPENFLY_ENV, task=dataclasses.replace(OPENFLY_ENV.task,
                                                                     min_start_goal=140.0))
     seeds, keys = tasks.split_keys("val_unseen", B, cfg)
