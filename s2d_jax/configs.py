@@ -355,8 +355,16 @@ class BCConfig:
     dagger_beta: float = 0.0  # prob. of executing the policy's action instead of the expert's
     horizon: int = 0  # rollout length for BC (0: env.max_steps); expert episodes end earlier
     schedule_steps: int = 0  # length of the learning-rate schedule (0: steps)
+    # How the loss re-evaluates the policy on the expert's trajectory: "recurrent" replays it
+    # through its carry from the first frame (T sequential steps, the gradient through the
+    # whole history); "stored" lets the policy run beside the expert in the rollout (its own
+    # carry, from the current parameters, recorded before each step) and evaluates all T·B
+    # steps as one batch, the gradient through the current step only (rl/bc.py). With the
+    # policy running anyway, DAgger mixing (dagger_beta > 0) costs nothing extra there.
+    replay: str = "recurrent"
 
     def __post_init__(self):
+        _one_of(self.replay, GRPO_REPLAYS, "BCConfig.replay")
         _at_least(self, "steps batch", 1)
         _at_least(self, "horizon schedule_steps", 0)
         _positive(self, "lr")
@@ -623,3 +631,22 @@ def apply_overrides(cfg, overrides: dict | None, _prefix: str = ""):
 def to_dict(cfg) -> dict:
     """Plain-JSON view of a config (for ``config.json``)."""
     return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict, base: TrainConfig | None = None) -> TrainConfig:
+    """The config a ``config.json`` describes (the inverse of :func:`to_dict`).
+
+    Every field is applied as an override of ``base`` (default ``TrainConfig()``), so an
+    unknown or ill-typed key stops with the same one-line message as a bad ``--set``.
+    """
+    flat: dict[str, object] = {}
+
+    def walk(d, prefix):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, prefix + k + ".")
+            else:
+                flat[prefix + k] = ",".join(v) if isinstance(v, list) else v
+
+    walk(data, "")
+    return apply_overrides(TrainConfig() if base is None else base, flat)

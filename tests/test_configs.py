@@ -212,3 +212,17 @@ def test_seed_flag_equals_set_seed():
     assert build_config(parse_args(["--set", "seed=7"])).seed == 7
     assert build_config(parse_args(["--seed", "7", "--set", "seed=7"])).seed == 7
     assert build_config(parse_args([])).seed == 0
+
+
+def test_config_json_round_trip_and_errors():
+    import json
+
+    from s2d_jax.configs import from_dict
+
+    for name in ("quick", "full", "smoke"):
+        cfg = apply_overrides(preset(name), {"eval.splits": "val_unseen,test"})
+        assert from_dict(json.loads(json.dumps(to_dict(cfg), default=float))) == cfg
+    data = json.loads(json.dumps(to_dict(preset("quick")), default=float))
+    data["reward"]["eps_g"] = 20.0  # a key this version no longer has
+    with pytest.raises(ValueError, match="unknown config key 'reward.eps_g'"):
+        from_dict(data)

@@ -67,9 +67,20 @@ def stored_logits(policy, params, carries, obs: Observation, view=None) -> jnp.n
     return logits.astype(jnp.float32).reshape((t, b) + logits.shape[1:])
 
 
-def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray):
-    """Masked mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``."""
-    logits = replay_logits(policy, params, obs)
+def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray,
+            carries=None, view=None):
+    """Masked mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``.
+
+    Without ``carries`` the policy is replayed through its carry from the first frame
+    (:func:`replay_logits`, exact, T sequential steps, the gradient through the whole
+    history); with the carries recorded before each step by the policy itself during the
+    rollout (``BCConfig.replay = "stored"``) every step is evaluated at once
+    (:func:`stored_logits`): the same logits, the gradient through the current step only.
+    """
+    if carries is None:
+        logits = replay_logits(policy, params, obs, view)
+    else:
+        logits = stored_logits(policy, params, carries, obs, view)
     nll = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
     w = mask.astype(jnp.float32)
     n = jnp.maximum(w.sum(), 1.0)

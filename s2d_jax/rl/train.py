@@ -162,17 +162,21 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         key_ep, key_reset, key_roll = jax.random.split(key, 3)
         episodes, valid = sample_train(key_ep, b_cfg.batch)
         state0 = reset_batch(key_reset, episodes)
-        if b_cfg.dagger_beta > 0.0:
+        stored = b_cfg.replay == "stored"
+        if b_cfg.dagger_beta > 0.0 or stored:
             agent = rollout.policy_agent(policy, state.params, "sample",
-                                         expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta)
+                                         expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta,
+                                         record_carry=stored)
         else:
             agent = rollout.expert_agent(env_cfg.preset)
         roll = rollout.unroll(env, agent, state0, key_roll, bc_horizon)
         tr = jax.lax.stop_gradient(roll.transitions)
         mask = tr.mask & valid[None, :]  # an episode without a valid route teaches nothing
+        carries = tr.aux["carry"] if stored else None
+        view = (tr.aux["phi"], tr.aux["phi_ok"]) if "phi" in tr.aux else None
         (loss, m), grads = jax.value_and_grad(
-            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask), has_aux=True
-        )(state.params)
+            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view),
+            has_aux=True)(state.params)
         state, ok = guarded_update(bc_opt, state, loss, grads)
         state = state.replace(step=state.step + 1)
         m = dict(m, **{"train/grad_norm": optax.tree.norm(grads),
