@@ -160,10 +160,48 @@ def test_episode_frame_and_privileged_info(env, fns, episodes):
     # In the episode frame a forward move is +x, whatever the world yaw.
     np.testing.assert_allclose(est[moved, 0], 3.0, atol=1e-4)
     np.testing.assert_allclose(est[moved, 1], 0.0, atol=1e-4)
-    # The observation carries no privileged field.
-    assert not hasattr(state.obs, "goal") and "goal" not in state.obs.__dataclass_fields__
     p = jnp.array([3.0, 4.0, 5.0, 0.5])
     np.testing.assert_allclose(to_episode_frame(p, p), 0.0, atol=1e-6)
+
+
+def _assert_same_obs(a, b, when):
+    """Observations a and b are equal leaf by leaf (the failing leaf is named)."""
+    leaves_a = jax.tree_util.tree_leaves_with_path(a)
+    leaves_b = jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for (path, x), y in zip(leaves_a, leaves_b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y),
+                                      err_msg=f"obs{jax.tree_util.keystr(path)} {when}")
+
+
+def test_observation_does_not_see_the_hidden_goal(env, fns, episodes):
+    """Same scene, start pose, instruction tokens and mention mask (so the same rendered
+    view and grounding), but another goal, route, sub-goals and target landmark: every
+    observation leaf is identical after reset and after each step, with the same keys and
+    noise, while the privileged ``state.info`` does see the change."""
+    reset, step = fns
+    s = episodes.scene.center.shape[1]
+    moved = episodes.replace(
+        goal=episodes.goal + jnp.array([37.0, -23.0, 11.0]),
+        reference=episodes.reference[:, ::-1] + 5.0,
+        reference_len=jnp.maximum(episodes.reference_len - 1, 2),
+        subgoals=episodes.subgoals[:, ::-1] - 7.0,
+        subgoal_valid=~episodes.subgoal_valid,
+        target=(episodes.target + 1) % s)
+    noisy = jax.tree.map(lambda x: jnp.full(B, x, jnp.float32), NoiseParams(0.05, 0.1, 0.1, 0.1))
+    keys = jax.random.split(jax.random.PRNGKey(6), B)
+    a, b = reset(keys, episodes, noisy), reset(keys, moved, noisy)
+    _assert_same_obs(a.obs, b.obs, "after reset")
+    # the hidden goal really changed what the simulator knows: d(s_1, g) differs everywhere
+    assert np.all(np.abs(np.asarray(a.info["d_start"]) - np.asarray(b.info["d_start"])) > 1e-3)
+    rng = np.random.default_rng(6)
+    for t in range(3):
+        act = jnp.asarray(rng.integers(1, env.action_size, B), jnp.int32)  # no STOP
+        a, b = step(a, act), step(b, act)
+        _assert_same_obs(a.obs, b.obs, f"after step {t + 1}")
+        np.testing.assert_array_equal(np.asarray(a.info["pose"]), np.asarray(b.info["pose"]))
+        assert np.all(np.abs(np.asarray(a.info["dist"]) - np.asarray(b.info["dist"])) > 1e-3)
+    assert not np.allclose(np.asarray(a.reward), np.asarray(b.reward))
 
 
 def test_bad_input_errors(env, fns, episodes):
