@@ -106,11 +106,31 @@ def test_grpo_loss_hand_and_grad(loss_and_grad):
     adv = jnp.array([[1.0, -1.0]])
     mask = jnp.array([[[1, 1, 1], [1, 1, 0]]], jnp.float32)
     (loss, metrics), g = loss_and_grad(logits, actions, logp_old, ref, adv, mask, 0.2, 0.1)
-    # reference value from the objective with the same ingredients
-    kl = grpo.categorical_kl(logits, ref)
-    j = grpo.grpo_objective(logp_cur, logp_old, adv, kl, mask, 0.2, 0.1)
-    assert float(loss) == pytest.approx(-float(j), rel=1e-5)
-    assert float(metrics["grpo/objective"]) == pytest.approx(float(j), rel=1e-5)
+    # The expected J by hand, in numpy (float64), ε_c = 0.2, β = 0.1.
+    z, zr = np.asarray(logits, np.float64), np.asarray(ref, np.float64)
+    log_p = z - z.max(-1, keepdims=True)
+    log_p -= np.log(np.exp(log_p).sum(-1, keepdims=True))
+    log_q = zr - zr.max(-1, keepdims=True)
+    log_q -= np.log(np.exp(log_q).sum(-1, keepdims=True))
+    kl = (np.exp(log_p) * (log_p - log_q)).sum(-1)  # KL(π_θ ‖ π_ref) per step, [1, 2, 3]
+    # log ρ = log π_θ(a) − log π_old(a) = −(the offsets above): ρ = 1, e^−0.3, e^0.3 | e^−0.1, 1
+    rho = np.exp(-np.array([[[0.0, 0.3, -0.3], [0.1, 0.0, 0.0]]]))
+    # min(ρA, clip(ρ, 0.8, 1.2)A):
+    #   traj 1, A = +1: min(1, 1) = 1; min(0.7408, 0.8) = 0.7408; min(1.3499, 1.2) = 1.2
+    #   traj 2, A = −1: min(−0.9048, −0.9048) = −0.9048; min(−1, −1) = −1; (step 3 masked)
+    ell = np.array([[[1.0, math.exp(-0.3), 1.2], [-math.exp(-0.1), -1.0, 0.0]]])
+    a = np.array([1.0, -1.0])[None, :, None]
+    m = np.asarray(mask, np.float64)
+    np.testing.assert_allclose(np.minimum(rho * a, np.clip(rho, 0.8, 1.2) * a) * m, ell,
+                               rtol=1e-12)
+    per_traj = (m * (ell - 0.1 * kl)).sum(-1) / m.sum(-1)  # 1/T_i Σ_t, T = (3, 2)
+    # surrogate means (1 + 0.740818 + 1.2)/3 = 0.980273 and (−0.904837 − 1)/2 = −0.952419
+    np.testing.assert_allclose((m * ell).sum(-1) / m.sum(-1), [[0.980273, -0.952419]],
+                               atol=1e-6)
+    j = per_traj.mean()  # 1/M Σ_i, then the mean over the G = 1 group
+    assert float(metrics["grpo/objective"]) == pytest.approx(j, rel=1e-5, abs=1e-6)
+    assert float(loss) == pytest.approx(-j, rel=1e-5, abs=1e-6)
+    assert float(metrics["grpo/kl"]) == pytest.approx((m * kl).sum() / 5, rel=1e-5)
     # ratios e^0, e^−0.3, e^0.3, e^−0.1, e^0 over the 5 valid steps;
     # |ρ − 1| > 0.2 for e^−0.3 = 0.741 and e^0.3 = 1.350 -> clip_frac 2/5
     assert float(metrics["grpo/clip_frac"]) == pytest.approx(0.4)
