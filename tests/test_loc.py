@@ -57,6 +57,13 @@ def test_stagnation_hand_sequence():
     assert got == expected
 
 
+# Node embeddings of the star graph below, against ē = (1, 0, 0, 0):
+# node 0 (current, explored) cos 1; node 1 cos 1; node 2 cos −0.5 (|e| = 2); node 3 cos 0.8;
+# nodes 4, 5 (not in the graph) cos 1.
+NODE_EMB = np.array([[1.0, 0, 0, 0], [2, 0, 0, 0], [-1, 0, np.sqrt(3.0), 0], [0.8, 0.6, 0, 0],
+                     [1, 0, 0, 0], [1, 0, 0, 0]])
+
+
 @pytest.fixture(scope="module")
 def graph_and_module():
     # a star: explored node 0 (current) linked to frontiers 1, 2, 3 at 6, 4, 5 m
@@ -69,7 +76,7 @@ def graph_and_module():
     np.fill_diagonal(dist[:4, :4], 0.0)
     g = T.init_graph(v, 4).replace(
         pos=jnp.array([[0.0, 0, 0], [6, 0, 0], [0, 4, 0], [0, -5, 0], [0, 0, 0], [0, 0, 0]]),
-        emb=jnp.asarray(np.random.RandomState(0).randn(v, 4), jnp.float32),
+        emb=jnp.asarray(NODE_EMB, jnp.float32),
         valid=jnp.arange(v) < 4, explored=jnp.arange(v) == 0, adj=jnp.asarray(adj),
         dist=jnp.asarray(dist), count=jnp.int32(4))
     mod = L.LocModule(4, 100.0)
@@ -77,14 +84,29 @@ def graph_and_module():
     return g, params
 
 
+def _gelu(x):  # flax's nn.gelu: the tanh approximation
+    return 0.5 * x * (1.0 + np.tanh(np.sqrt(2.0 / np.pi) * (x + 0.044715 * x**3)))
+
+
 def test_loc_cue_only_when_stagnant_with_frontier(graph_and_module):
     g, params = graph_and_module
-    e_bar = jnp.array([1.0, 0.5, 0.0, -1.0])
+    e_bar = jnp.array([1.0, 0.0, 0.0, 0.0])
     apply = _jit(L.LocModule(4, 100.0).apply)
     e_loc, active, target = apply(params, g, e_bar, jnp.zeros(4), True)
-    idx, _ = L.select_frontier(g.emb, e_bar, g.dist[0], g.valid & ~g.explored)
-    assert bool(active) and int(target) == int(idx) and int(idx) in (1, 2, 3)
-    assert float(jnp.abs(e_loc).max()) > 0
+    # Frontier = nodes 1, 2, 3 (node 0 is explored, 4 and 5 are not in the graph).
+    # d_G(0, v) = 6, 4, 5 -> d_min = 4, d_max = 6, d̄ = 2/2, 0/2, 1/2 = 1, 0, 0.5;
+    # s̄ = (1 + cos)/2 = (1 + 1)/2, (1 − 0.5)/2, (1 + 0.8)/2 = 1, 0.25, 0.9;
+    # score = s̄ − d̄ = 0, 0.25, 0.4 -> v* = 3: neither the nearest (2) nor the most
+    # similar (1), nor the explored current node 0 (cos 1, d 0).
+    assert bool(active) and int(target) == 3
+    # e_loc = Enc_loc(v*) = W2 gelu(W1 f + b1) + b2 over f = e_3 ‖ (pos_3 − pose) / 100 in
+    # the body frame (yaw 0: (0, −5, 0) / 100) ‖ d_G(0, 3) / 100 = 5 / 100.
+    p = jax.tree.map(np.asarray, params["params"])
+    f = np.concatenate([NODE_EMB[3], [0.0, -0.05, 0.0], [0.05]])
+    want = _gelu(f @ p["enc1"]["kernel"] + p["enc1"]["bias"]) @ p["enc2"]["kernel"]
+    want = want + p["enc2"]["bias"]
+    np.testing.assert_allclose(np.asarray(e_loc), want, rtol=1e-5, atol=1e-6)
+    assert np.abs(want).max() > 1e-3
     e_loc, active, target = apply(params, g, e_bar, jnp.zeros(4), False)  # not stagnant
     assert not bool(active) and int(target) == -1
     np.testing.assert_array_equal(e_loc, np.zeros(4))
