@@ -166,19 +166,30 @@ def views():
 
 
 def test_make_clip_batch(views):
-    from s2d_jax.envs import language
+    from s2d_jax.envs import language, semantics
 
     env, (images, tokens, masks, n_vis) = views
     assert images.shape == (8, env.camera.height, env.camera.width, 3)
     assert tokens.shape == masks.shape == (8, env.task.max_tokens)
     assert images.min() >= 0.0 and images.max() <= 1.0
     vocab = language.default_vocabulary()
+    # Every visible landmark fits the description: at most 3 prefix words ("you can see"),
+    # 4 tokens for the first "<article> <colour> <category>" (categories of up to 2 words),
+    # 5 for each further one ("and" first), BOS and EOS: 3 + 4 + 5 (k − 1) + 2 <= 48 for
+    # k <= 8 landmarks.
+    assert env.task.max_tokens == 48 and n_vis.max() <= 8, n_vis
+    assert n_vis.max() >= 2, n_vis  # the batch has views with several landmarks
+    colours = set(semantics.COLORS)
     for i in range(8):
         text = vocab.decode(tokens[i], masks[i])
         # "only plain buildings" exactly when no landmark is visible
         assert (text == "only plain buildings") == (n_vis[i] == 0), text
-        # one "<article> <colour> <category>" phrase per visible landmark
-        assert n_vis[i] == 0 or text.count(" and ") == n_vis[i] - 1 or n_vis[i] > 6, text
+        # one "<article> <colour> <category>" phrase per visible landmark, none dropped
+        words = text.split()
+        assert n_vis[i] == 0 or text.count(" and ") == n_vis[i] - 1, (text, n_vis[i])
+        phrases = sum(w in ("a", "an") and nxt in colours for w, nxt in zip(words, words[1:]))
+        assert phrases == n_vis[i] or n_vis[i] == 0, (text, n_vis[i])
+        assert int(masks[i].sum()) == len(words) + 2, text  # BOS, the words, EOS
     with pytest.raises(ValueError, match="split"):
         clip.make_clip_batch(jax.random.PRNGKey(0), env, 2, split="dev")
 
