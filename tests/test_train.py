@@ -87,8 +87,21 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     ref = jax.tree.leaves(state.ref_params)
     bc_leaves = jax.tree.leaves(bc_state.params)
     assert all(np.array_equal(a, b) for a, b in zip(ref, bc_leaves))
-    assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches
+    assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches == 2
     assert int(state.skipped) == 0
+    moved = [np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+             for a, b in zip(jax.tree.leaves(state.params), bc_leaves)]
+    assert all(np.isfinite(d).all() for d in moved)
+    # Two Adam updates at the schedule's learning rates lr_0 = 0.1·lr (warm-up start) and
+    # lr_1 = lr. Adam moves an entry by lr_t·|m̂_t|/(√v̂_t + ε): at most 1 at t = 1 and,
+    # by Cauchy–Schwarz over (g_1, g_2), at most
+    # (0.09² / 0.000999 + 0.1² / 0.001)^½ · 0.001999^½ / 0.19 = 1.0014 at t = 2.
+    lr = CFG.grpo.lr
+    biggest = max(float(d.max()) for d in moved)
+    assert biggest <= (0.1 + 1.0014) * lr * 1.001, biggest
+    # an entry whose gradient kept its sign moves by about lr_0 + lr_1
+    assert biggest >= 0.5 * lr, biggest
+    assert sum(int((d > 0).sum()) for d in moved) > 0.5 * sum(d.size for d in moved)
 
 
 def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
