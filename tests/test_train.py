@@ -104,17 +104,54 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     assert sum(int((d > 0).sum()) for d in moved) > 0.5 * sum(d.size for d in moved)
 
 
-def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
-    """Repeated GRPO iterations on one batch (same episodes, same sampling noise) must raise
-    its mean composite return: the update moves π toward the better trajectories."""
-    _, bc_state, _ = bc_run
-    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
-    key = jax.random.PRNGKey(21)
-    returns = []
-    for _ in range(8):
-        state, m = trainer.grpo_step(state, key)
-        returns.append(float(m["train/return"]))
-    assert np.mean(returns[-3:]) > returns[0] + 0.02, returns
+@pytest.fixture(scope="module")
+def grpo_batch(trainer, bc_run, clip_params):
+    """A GRPO state at the BC parameters and one fused rollout of it (2 groups × 2)."""
+    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(31)
+    return state, key, jax.jit(trainer.grpo_collect)(state, key)
+
+
+def _objective_at(trainer, state, params, roll, key):
+    """J of one recorded batch at ``params`` (π_old = the rollout's policy): the objective
+    grpo_update reports is computed before its (single, E = mb = 1) update."""
+    return float(trainer.grpo_update(state.replace(params=params), roll, key)[1]["grpo/objective"])
+
+
+def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
+    """Repeated GRPO updates on one recorded batch move π_θ toward its better trajectories:
+    the clipped surrogate J rises from 0 well above what a no-op, a random or the reversed
+    update of the same size reaches."""
+    assert CFG.grpo.epochs == CFG.grpo.minibatches == 1
+    state0, key, roll = grpo_batch
+    state, objs = state0, []
+    for _ in range(10):
+        state, m = trainer.grpo_update(state, roll, key)
+        objs.append(float(m["grpo/objective"]))
+    assert int(state.skipped) == 0
+    # At θ = π_old = π_ref: ρ = 1 and KL = 0, so J = mean_i A_i, and the advantages of each
+    # group sum to 0 -> J = 0 (a no-op update stays there).
+    assert abs(objs[0]) < 1e-5, objs
+    # Both groups have distinct returns, so |A_i| = 1 for all four trajectories (M = 2).
+    adv_abs = float(m["train/adv_abs"])
+    assert adv_abs > 0.99, adv_abs
+    # Clipping caps the gain at ε_c·mean|A| = 0.2 (every ratio at 1 ± ε_c in A's direction).
+    # After 9 updates J must reach a tenth of that.
+    gain_cap = CFG.grpo.clip_eps * adv_abs
+    assert objs[-1] >= 0.1 * gain_cap, objs
+    # Controls with the same displacement Δ = θ_10 − θ_0: its entries shuffled with random
+    # signs (the same size, no direction) and −Δ (the reversed update).
+    theta0 = state0.params
+    delta = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, theta0)
+    rng = np.random.default_rng(0)
+    shuffled = jax.tree.map(
+        lambda d: rng.permutation(d.ravel()).reshape(d.shape) * rng.choice([-1.0, 1.0], d.shape),
+        delta)
+    add = lambda t, d, c: jax.tree.map(lambda a, b: a + c * jnp.asarray(b, a.dtype), t, d)
+    j_rand = _objective_at(trainer, state0, add(theta0, shuffled, 1.0), roll, key)
+    j_back = _objective_at(trainer, state0, add(theta0, delta, -1.0), roll, key)
+    assert abs(j_rand) < 0.25 * objs[-1], (j_rand, objs)
+    assert j_back < -0.25 * objs[-1], (j_back, objs)
 
 
 def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_params):
