@@ -154,16 +154,46 @@ def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
     assert j_back < -0.25 * objs[-1], (j_back, objs)
 
 
+def _scan_lengths(jaxpr, out=None):
+    """Lengths of every ``scan`` in a jaxpr, its sub-jaxprs included."""
+    out = [] if out is None else out
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            out.append(eqn.params["length"])
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    _scan_lengths(sub.jaxpr, out)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    _scan_lengths(sub, out)
+    return out
+
+
 def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_params):
     """grpo.replay="stored" traces to a step with the same state and metrics as the
-    recurrent one (traced only: its numerics are tested at the policy level, in
-    tests/test_policy.py, where compiling costs seconds instead of a minute)."""
+    recurrent one; its rollout records the policy carry before every step, and its update
+    evaluates all T steps at once: no T-step scan, where the recurrent replay has one
+    forward and one backward. (Traced only: compiling the stored step costs about a minute
+    on 2 cores; its numerics are tested at the policy level, in tests/test_policy.py.)"""
     stored = make_train(dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo,
                                                                           replay="stored")))
     state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
     chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.grpo_step, state, key),
                                                   jax.eval_shape(trainer.grpo_step, state, key))
+    t = CFG.grpo.horizon
+    b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
+    roll_s = jax.eval_shape(stored.grpo_collect, state, key)
+    roll_r = jax.eval_shape(trainer.grpo_collect, state, key)
+    assert "carry" in roll_s.transitions.aux and "carry" not in roll_r.transitions.aux
+    obs1 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype),
+                        roll_s.transitions.obs)
+    carry1 = jax.eval_shape(trainer.policy.initial_carry, state.params, obs1)
+    per_step = jax.tree.map(lambda x: jax.ShapeDtypeStruct((t, b) + x.shape, x.dtype), carry1)
+    chex.assert_trees_all_equal_shapes_and_dtypes(roll_s.transitions.aux["carry"], per_step)
+    lengths_s = _scan_lengths(jax.make_jaxpr(stored.grpo_update)(state, roll_s, key).jaxpr)
+    lengths_r = _scan_lengths(jax.make_jaxpr(trainer.grpo_update)(state, roll_r, key).jaxpr)
+    assert t not in lengths_s and lengths_r.count(t) == 2, (lengths_s, lengths_r)
 
 
 def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_params):
