@@ -196,12 +196,30 @@ def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_pa
     assert t not in lengths_s and lengths_r.count(t) == 2, (lengths_s, lengths_r)
 
 
-def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_params):
+def _expected_reward_terms(tr, d_start, p, w):
+    """Progress, goal and deviation terms [T, B] from the recorded transitions, in numpy:
+    d_t = d before the action (d_start at t = 0, else the previous step's d_{t+1})."""
+    dist, mask = np.asarray(tr.dist, np.float64), np.asarray(tr.mask, bool)
+    d_t = np.concatenate([d_start[None], dist[:-1]])
+    big_d = np.maximum(d_start, p.eps_n)  # D = max(d(s_1, g), ε_n)
+    bar = lambda d: np.clip(d / big_d, 0.0, 1.0)
+    progress = p.lam_p * (bar(d_t) - bar(dist))
+    goal = np.where((np.asarray(tr.action) == 0) & (dist <= p.eps_g), p.lam_g, 0.0)
+    deviation = np.zeros_like(dist)
+    n = np.zeros(dist.shape[1])
+    for t in range(dist.shape[0]):  # n_{t+1} = n_t + 1 if d_{t+1} > d_t + ε_d, else 0
+        n = np.where(mask[t], np.where(dist[t] > d_t[t] + p.eps_d, n + 1, 0), n)
+        deviation[t] = -p.lam_c * np.minimum(n, w) / w * bar(dist[t])
+    return {k: np.where(mask, v, 0.0) for k, v in
+            (("progress", progress), ("goal", goal), ("deviation", deviation))}
+
+
+def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch):
     """The bench's unfused loop (one jitted call per time step from Python) must be the same
-    work as the fused rollout inside grpo_step: same actions, logits and reward terms."""
-    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
-    key = jax.random.PRNGKey(31)
-    fused = jax.device_get(jax.jit(trainer.grpo_collect)(state, key).transitions)
+    work as the fused rollout inside grpo_step: same actions, logits and reward terms; and
+    the reward terms are those of the recorded distances (checked here in numpy)."""
+    state, key, fused_roll = grpo_batch
+    fused = jax.device_get(fused_roll.transitions)
     loop = jax.device_get(trainer.grpo_collect_loop(state, key).transitions)
     t = CFG.grpo.horizon or CFG.env.max_steps
     b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
@@ -212,6 +230,23 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_p
     np.testing.assert_allclose(loop.aux["ref_logits"], fused.aux["ref_logits"], atol=1e-4)
     for name, v in fused.extras.items():
         np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
+    # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
+    goal = np.asarray(fused_roll.final_state.info["episode"].goal, np.float64)  # [B, 3]
+    d_start = np.linalg.norm(np.asarray(fused_roll.start_pose)[:, :3] - goal, axis=-1)
+    d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
+    np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
+    want = _expected_reward_terms(fused, d_start, CFG.reward, CFG.reward_window)
+    for name, v in want.items():
+        np.testing.assert_allclose(fused.extras[name], v, atol=1e-5, err_msg=name)
+    # The batch exercises every term: a STOP inside the radius, a deviation streak, progress
+    # (and the trajectory with the STOP ends there: masked afterwards).
+    assert want["goal"].sum() == CFG.reward.lam_g and (want["deviation"] < 0).any()
+    assert (want["progress"] > 0).any() and (want["progress"] < 0).any()
+    assert not fused.mask.all()
+    np.testing.assert_allclose(fused.extras["path"],
+                               fused.extras["revisit"] + fused.extras["deviation"], atol=1e-6)
+    total = sum(fused.extras[k] for k in ("progress", "goal", "semantic", "path"))
+    np.testing.assert_allclose(fused.extras["total"], total, atol=1e-5)
 
 
 def test_nan_update_is_skipped_and_counted():
