@@ -306,19 +306,53 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
 
 def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unseen):
     params0, state, _ = bc_run
-    eps = jax.tree.map(lambda x: x[:CFG.eval.episodes], val_unseen)
-    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), params0, state.params)
+    n = CFG.eval.episodes
+    eps = jax.tree.map(lambda x: x[:n], val_unseen)
+    # Rows: (initial params, no noise), (BC params, no noise), (BC params, noisy).
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b, b]), params0, state.params)
     from s2d_jax.configs import NoiseParams
 
+    noise = NoiseParams(image_sigma=jnp.array([0.0, 0.0, 0.2]),
+                        pose_drift_sigma=jnp.array([0.0, 0.0, 1.0]),
+                        miss_rate=jnp.array([0.0, 0.0, 0.5]),
+                        label_noise=jnp.array([0.0, 0.0, 0.5]))
+    key = jax.random.PRNGKey(6)
+
+    def sweep_row(p, nz):
+        # the evaluation, and what the policy sees at its reset (the same key) and after
+        # one forward 3 m
+        s0 = trainer.reset_batch(jax.random.split(key)[0], eps, nz)
+        s1 = jax.vmap(trainer.env.step)(s0, jnp.ones((n,), jnp.int32))
+        return (trainer.evaluate(p, eps, key, nz), s0.obs.rgb, s0.obs.proposals,
+                s1.obs.pose_est, s1.info["collisions"])
+
     # One compiled sweep over (parameter set, noise level) pairs.
-    noise = NoiseParams(image_sigma=jnp.array([0.0, 0.2]), pose_drift_sigma=jnp.array([0.0, 1.0]),
-                        miss_rate=jnp.array([0.0, 0.5]), label_noise=jnp.array([0.0, 0.5]))
-    sweep = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None, 0)))
-    out = jax.device_get(sweep(stacked, eps, jax.random.PRNGKey(6), noise))
-    assert out["success"].shape == (2, CFG.eval.episodes) and np.all(np.isfinite(out["ne"]))
-    # Row 0 of the sweep (initial params, zero noise) equals a direct evaluation.
-    direct0 = jax.device_get(trainer.evaluate_rollout(params0, eps, jax.random.PRNGKey(6))[0])
-    np.testing.assert_allclose(out["ne"][0], direct0["ne"], rtol=1e-4, atol=1e-3)
+    out, rgb, props, pose_est, coll = jax.device_get(jax.jit(jax.vmap(sweep_row))(stacked, noise))
+    assert out["success"].shape == (3, n) and np.all(np.isfinite(out["ne"]))
+    # Rows 0 and 1 (zero noise) equal direct evaluations of their parameter sets.
+    for row, params in ((0, params0), (1, state.params)):
+        direct = jax.device_get(trainer.evaluate_rollout(params, eps, key)[0])
+        for k in ("ne", "success", "steps"):
+            np.testing.assert_allclose(out[k][row], direct[k], rtol=1e-4, atol=1e-3)
+    # The noise reaches the observations. RGB: x + σ·N(0, 1) clipped to [0, 1], σ = 0.2;
+    # the RMS change is σ where no clipping cuts it, less where it does.
+    np.testing.assert_array_equal(rgb[0], rgb[1])
+    rms = float(np.sqrt(np.mean((rgb[2] - rgb[1]) ** 2)))
+    assert 0.1 < rms < 0.2 * 1.05, rms
+    # Pose estimate after forward 3 m: exactly (3, 0, 0, 0) without drift; with σ = 1 m
+    # per executed action a random walk step is added to every moved episode.
+    moved = coll[1] == 0
+    assert moved.sum() >= n // 2
+    np.testing.assert_allclose(pose_est[1][moved], np.tile([3.0, 0, 0, 0], (moved.sum(), 1)),
+                               atol=1e-4)
+    drift = np.abs(pose_est[2][moved] - pose_est[1][moved])[:, :3]
+    assert (drift.max(-1) > 1e-2).all(), drift
+    # Misses (0.5) and label flips (0.5) change the detector's proposals.
+    assert props.valid[1].any()
+    assert not (np.array_equal(props.valid[2], props.valid[1])
+                and np.array_equal(props.desc[2], props.desc[1]))
+    # ... and the outcome: the same policy flies other paths under noise.
+    assert not np.allclose(out["ne"][2], out["ne"][1], atol=1e-3), out["ne"]
 
 
 def test_minibatch_divisibility_error():
