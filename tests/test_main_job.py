@@ -4,10 +4,12 @@ import json
 import os
 import shutil
 
+import numpy as np
 import pytest
 
 from experiments import grpo_openfly
 from s2d_jax.configs import apply_overrides, preset
+from s2d_jax.envs import tasks
 from s2d_jax.experiment import BASELINES, run
 
 # The smoke preset as it is (the trainer tests compile the same programs), one eval split.
@@ -69,13 +71,6 @@ def test_smoke_run_writes_every_output(full_run):
     with open(os.path.join(run_dir, "results.json")) as f:
         saved = json.load(f)
     assert saved == results
-    row = saved["val_unseen"]
-    assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row) and row["episodes"] == 8
-    assert 0.0 <= row["sr"] <= 100.0 and row["ne"] >= 0.0
-    assert set(saved["baselines"]) == set(BASELINES)
-    for name in BASELINES:
-        assert {"ne", "sr", "osr", "spl"} <= set(saved["baselines"][name]["val_unseen"])
-    assert saved["baselines"]["stop"]["val_unseen"]["sr"] == 0.0
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         recs = [json.loads(line) for line in f]
     stages = {r["stage"] for r in recs}
@@ -88,6 +83,38 @@ def test_smoke_run_writes_every_output(full_run):
     assert all(times[f"time/{s}_s"] > 0.0 for s in ("clip", "bc", "grpo", "eval"))
     with open(os.path.join(run_dir, "config.json")) as f:
         assert json.load(f)["bc"]["steps"] == 4
+
+
+def test_smoke_results_are_what_the_configuration_implies(full_run, config):
+    """The splits and episode counts are the configured ones; the scripted baselines'
+    rows are known in advance from the episodes alone."""
+    saved = full_run[1]
+    splits = set(config.eval.splits)
+    assert splits == {"val_unseen"} and set(saved) == splits | {"baselines"}
+    assert set(saved["baselines"]) == set(BASELINES)
+    rows = [saved[s] for s in splits] + [saved["baselines"][b][s] for b in BASELINES
+                                         for s in splits]
+    assert all(set(saved["baselines"][b]) == splits for b in BASELINES)
+    for row in rows:
+        assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row)
+        assert row["episodes"] == config.eval.episodes == 8, row
+        # the final position is one of the visited ones: success implies oracle success
+        assert row["sr"] <= row["osr"], row
+        assert 1.0 <= row["steps"] <= config.env.max_steps, row
+    for split in splits:
+        episodes = tasks.make_split(split, config.eval.episodes, config.env)
+        d0 = np.linalg.norm(np.asarray(episodes.start_pose)[:, :3]
+                            - np.asarray(episodes.goal), axis=-1)  # start–goal distance
+        assert d0.min() > config.env.success_radius  # no episode starts inside the radius
+        # The route expert reaches every goal and stops there.
+        expert = saved["baselines"]["expert"][split]
+        assert expert["sr"] == 100.0 and expert["osr"] == 100.0, expert
+        assert expert["ne"] < config.env.success_radius, expert
+        # STOP at once: one action, the final position is the start, so NE is the mean
+        # start–goal distance and neither success nor oracle success (d0 > 20 m).
+        stop = saved["baselines"]["stop"][split]
+        assert stop["sr"] == stop["osr"] == stop["spl"] == 0.0 and stop["steps"] == 1.0, stop
+        assert stop["ne"] == pytest.approx(float(d0.mean()), abs=2e-3), (stop, d0)
 
 
 def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
