@@ -1,4 +1,5 @@
-"""Data parallelism: the step sharded over a 4-device CPU mesh equals the one-device step."""
+"""Data parallelism: the BC and GRPO steps sharded over a 4-device CPU mesh equal the
+one-device steps."""
 
 import json
 import os
@@ -9,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "tests", "scripts", "sharded_step.py")
 
 
-def test_sharded_bc_step_matches_single_device(request):
+def test_sharded_bc_and_grpo_steps_match_single_device(request):
     proc = getattr(request.config, "_sharded_step", None)  # started early by conftest.py
     if proc is None:
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -26,3 +27,16 @@ def test_sharded_bc_step_matches_single_device(request):
     assert res["bc_step_compiles"] == 1, res
     assert abs(res["loss_single"] - res["loss_sharded"]) < 1e-4 * max(1.0, res["loss_single"])
     assert res["max_param_diff"] < 1e-4 * max(1.0, res["param_scale"]), res
+    # GRPO: the same rollout (return, reward terms), the same gradient and the same update.
+    one, four = res["grpo_metrics_single"], res["grpo_metrics_sharded"]
+    assert set(one) == set(four)
+    for name in ("train/return", "train/grad_norm", "grpo/entropy", "reward/progress",
+                 "reward/path", "reward/semantic"):
+        assert abs(one[name] - four[name]) <= 1e-4 * abs(one[name]) + 1e-6, (name, one, four)
+    # The first update starts at π_θ = π_old = π_ref: ρ = 1 and KL = 0, so J = mean(A) = 0.
+    for m in (one, four):
+        assert abs(m["grpo/objective"]) < 1e-6 and abs(m["grpo/kl"]) < 1e-6, m
+    assert one["train/grad_norm"] > 0.0 and res["grpo_skipped"] == [0, 0], res
+    assert res["grpo_update_norm"] > 0.0
+    assert res["grpo_update_diff_norm"] < 1e-2 * res["grpo_update_norm"], res
+    assert res["grpo_step_compiles"] == 1, res

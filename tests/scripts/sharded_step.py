@@ -1,4 +1,5 @@
-"""Run the BC and GRPO steps on one device and sharded over a 4-device CPU mesh; print JSON.
+"""Run the BC and GRPO steps on one device and sharded over a 4-device CPU mesh; print JSON
+with both steps' losses, metrics and parameter updates side by side.
 
 Executed by ``tests/test_sharding.py`` in a fresh process, because the host-platform
 device count must be set before JAX starts.
@@ -41,11 +42,42 @@ def main():
     diffs = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
              for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params))]
     scale = max(float(np.max(np.abs(np.asarray(a)))) for a in jax.tree.leaves(s1.params))
-    print(json.dumps({"devices": len(jax.devices()), "loss_single": float(m1["bc/loss"]),
-                      "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
-                      "param_scale": scale, "shard_shapes": sorted(shards),
-                      "num_shards": len(episodes.addressable_shards),
-                      "bc_step_compiles": int(sharded.bc_step._cache_size())}))
+    out = {"devices": len(jax.devices()), "loss_single": float(m1["bc/loss"]),
+           "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
+           "param_scale": scale, "shard_shapes": sorted(shards),
+           "num_shards": len(episodes.addressable_shards),
+           "bc_step_compiles": int(sharded.bc_step._cache_size())}
+    out.update(grpo_comparison(cfg, single, sharded, s1.params))
+    print(json.dumps(out))
+
+
+def grpo_comparison(cfg, single, sharded, params):
+    """One GRPO step (2 groups × 2 trajectories: one per device) from the same state and
+    key on one device and over the mesh: its metrics, and the update Δθ it applies."""
+    from s2d_jax.envs import language
+    from s2d_jax.rl import clip
+
+    cam = cfg.env.camera
+    clip_params = clip.init_clip(jax.random.PRNGKey(9), cfg.clip,
+                                 language.default_vocabulary().size, (cam.height, cam.width),
+                                 cfg.env.task.max_tokens)
+    key, key_init = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
+    g1, n1 = single.grpo_step(single.grpo_init(params, clip_params, key_init), key)
+    g4, n4 = sharded.grpo_step(sharded.grpo_init(params, clip_params, key_init), key)
+    # again on the step's own output: no second compilation
+    jax.block_until_ready(sharded.grpo_step(jax.tree.map(jax.numpy.copy, g4), key))
+    theta0 = [np.asarray(a, np.float64) for a in jax.tree.leaves(params)]
+    d1 = [np.asarray(a, np.float64) - b for a, b in zip(jax.tree.leaves(g1.params), theta0)]
+    d4 = [np.asarray(a, np.float64) - b for a, b in zip(jax.tree.leaves(g4.params), theta0)]
+    norm = lambda xs: float(np.sqrt(sum(np.sum(x * x) for x in xs)))
+    names = ("train/return", "train/loss", "train/grad_norm", "grpo/objective", "grpo/kl",
+             "grpo/entropy", "reward/progress", "reward/path", "reward/semantic")
+    return {"grpo_metrics_single": {k: float(n1[k]) for k in names},
+            "grpo_metrics_sharded": {k: float(n4[k]) for k in names},
+            "grpo_update_norm": norm(d1),
+            "grpo_update_diff_norm": norm([a - b for a, b in zip(d1, d4)]),
+            "grpo_skipped": [int(g1.skipped), int(g4.skipped)],
+            "grpo_step_compiles": int(sharded.grpo_step._cache_size())}
 
 
 def sharded_episodes(trainer, cfg, key):
