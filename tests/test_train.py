@@ -87,41 +87,139 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     ref = jax.tree.leaves(state.ref_params)
     bc_leaves = jax.tree.leaves(bc_state.params)
     assert all(np.array_equal(a, b) for a, b in zip(ref, bc_leaves))
-    assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches
+    assert int(state.step) == 2 * CFG.grpo.epochs * CFG.grpo.minibatches == 2
     assert int(state.skipped) == 0
+    moved = [np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+             for a, b in zip(jax.tree.leaves(state.params), bc_leaves)]
+    assert all(np.isfinite(d).all() for d in moved)
+    # Two Adam updates at the schedule's learning rates lr_0 = 0.1·lr (warm-up start) and
+    # lr_1 = lr. Adam moves an entry by lr_t·|m̂_t|/(√v̂_t + ε): at most 1 at t = 1 and,
+    # by Cauchy–Schwarz over (g_1, g_2), at most
+    # (0.09² / 0.000999 + 0.1² / 0.001)^½ · 0.001999^½ / 0.19 = 1.0014 at t = 2.
+    lr = CFG.grpo.lr
+    biggest = max(float(d.max()) for d in moved)
+    assert biggest <= (0.1 + 1.0014) * lr * 1.001, biggest
+    # an entry whose gradient kept its sign moves by about lr_0 + lr_1
+    assert biggest >= 0.5 * lr, biggest
+    assert sum(int((d > 0).sum()) for d in moved) > 0.5 * sum(d.size for d in moved)
 
 
-def test_grpo_raises_the_return_on_its_batch(trainer, bc_run, clip_params):
-    """Repeated GRPO iterations on one batch (same episodes, same sampling noise) must raise
-    its mean composite return: the update moves π toward the better trajectories."""
-    _, bc_state, _ = bc_run
-    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
-    key = jax.random.PRNGKey(21)
-    returns = []
-    for _ in range(8):
-        state, m = trainer.grpo_step(state, key)
-        returns.append(float(m["train/return"]))
-    assert np.mean(returns[-3:]) > returns[0] + 0.02, returns
+@pytest.fixture(scope="module")
+def grpo_batch(trainer, bc_run, clip_params):
+    """A GRPO state at the BC parameters and one fused rollout of it (2 groups × 2)."""
+    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(31)
+    return state, key, jax.jit(trainer.grpo_collect)(state, key)
+
+
+def _objective_at(trainer, state, params, roll, key):
+    """J of one recorded batch at ``params`` (π_old = the rollout's policy): the objective
+    grpo_update reports is computed before its (single, E = mb = 1) update."""
+    return float(trainer.grpo_update(state.replace(params=params), roll, key)[1]["grpo/objective"])
+
+
+def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
+    """Repeated GRPO updates on one recorded batch move π_θ toward its better trajectories:
+    the clipped surrogate J rises from 0 well above what a no-op, a random or the reversed
+    update of the same size reaches."""
+    assert CFG.grpo.epochs == CFG.grpo.minibatches == 1
+    state0, key, roll = grpo_batch
+    state, objs = state0, []
+    for _ in range(10):
+        state, m = trainer.grpo_update(state, roll, key)
+        objs.append(float(m["grpo/objective"]))
+    assert int(state.skipped) == 0
+    # At θ = π_old = π_ref: ρ = 1 and KL = 0, so J = mean_i A_i, and the advantages of each
+    # group sum to 0 -> J = 0 (a no-op update stays there).
+    assert abs(objs[0]) < 1e-5, objs
+    # Both groups have distinct returns, so |A_i| = 1 for all four trajectories (M = 2).
+    adv_abs = float(m["train/adv_abs"])
+    assert adv_abs > 0.99, adv_abs
+    # Clipping caps the gain at ε_c·mean|A| = 0.2 (every ratio at 1 ± ε_c in A's direction).
+    # After 9 updates J must reach a tenth of that.
+    gain_cap = CFG.grpo.clip_eps * adv_abs
+    assert objs[-1] >= 0.1 * gain_cap, objs
+    # Controls with the same displacement Δ = θ_10 − θ_0: its entries shuffled with random
+    # signs (the same size, no direction) and −Δ (the reversed update).
+    theta0 = state0.params
+    delta = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, theta0)
+    rng = np.random.default_rng(0)
+    shuffled = jax.tree.map(
+        lambda d: rng.permutation(d.ravel()).reshape(d.shape) * rng.choice([-1.0, 1.0], d.shape),
+        delta)
+    add = lambda t, d, c: jax.tree.map(lambda a, b: a + c * jnp.asarray(b, a.dtype), t, d)
+    j_rand = _objective_at(trainer, state0, add(theta0, shuffled, 1.0), roll, key)
+    j_back = _objective_at(trainer, state0, add(theta0, delta, -1.0), roll, key)
+    assert abs(j_rand) < 0.25 * objs[-1], (j_rand, objs)
+    assert j_back < -0.25 * objs[-1], (j_back, objs)
+
+
+def _scan_lengths(jaxpr, out=None):
+    """Lengths of every ``scan`` in a jaxpr, its sub-jaxprs included."""
+    out = [] if out is None else out
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            out.append(eqn.params["length"])
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    _scan_lengths(sub.jaxpr, out)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    _scan_lengths(sub, out)
+    return out
 
 
 def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_params):
     """grpo.replay="stored" traces to a step with the same state and metrics as the
-    recurrent one (traced only: its numerics are tested at the policy level, in
-    tests/test_policy.py, where compiling costs seconds instead of a minute)."""
+    recurrent one; its rollout records the policy carry before every step, and its update
+    evaluates all T steps at once: no T-step scan, where the recurrent replay has one
+    forward and one backward. (Traced only: compiling the stored step costs about a minute
+    on 2 cores; its numerics are tested at the policy level, in tests/test_policy.py.)"""
     stored = make_train(dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo,
                                                                           replay="stored")))
     state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
     chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.grpo_step, state, key),
                                                   jax.eval_shape(trainer.grpo_step, state, key))
+    t = CFG.grpo.horizon
+    b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
+    roll_s = jax.eval_shape(stored.grpo_collect, state, key)
+    roll_r = jax.eval_shape(trainer.grpo_collect, state, key)
+    assert "carry" in roll_s.transitions.aux and "carry" not in roll_r.transitions.aux
+    obs1 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype),
+                        roll_s.transitions.obs)
+    carry1 = jax.eval_shape(trainer.policy.initial_carry, state.params, obs1)
+    per_step = jax.tree.map(lambda x: jax.ShapeDtypeStruct((t, b) + x.shape, x.dtype), carry1)
+    chex.assert_trees_all_equal_shapes_and_dtypes(roll_s.transitions.aux["carry"], per_step)
+    lengths_s = _scan_lengths(jax.make_jaxpr(stored.grpo_update)(state, roll_s, key).jaxpr)
+    lengths_r = _scan_lengths(jax.make_jaxpr(trainer.grpo_update)(state, roll_r, key).jaxpr)
+    assert t not in lengths_s and lengths_r.count(t) == 2, (lengths_s, lengths_r)
 
 
-def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_params):
+def _expected_reward_terms(tr, d_start, p, w):
+    """Progress, goal and deviation terms [T, B] from the recorded transitions, in numpy:
+    d_t = d before the action (d_start at t = 0, else the previous step's d_{t+1})."""
+    dist, mask = np.asarray(tr.dist, np.float64), np.asarray(tr.mask, bool)
+    d_t = np.concatenate([d_start[None], dist[:-1]])
+    big_d = np.maximum(d_start, p.eps_n)  # D = max(d(s_1, g), ε_n)
+    bar = lambda d: np.clip(d / big_d, 0.0, 1.0)
+    progress = p.lam_p * (bar(d_t) - bar(dist))
+    goal = np.where((np.asarray(tr.action) == 0) & (dist <= p.eps_g), p.lam_g, 0.0)
+    deviation = np.zeros_like(dist)
+    n = np.zeros(dist.shape[1])
+    for t in range(dist.shape[0]):  # n_{t+1} = n_t + 1 if d_{t+1} > d_t + ε_d, else 0
+        n = np.where(mask[t], np.where(dist[t] > d_t[t] + p.eps_d, n + 1, 0), n)
+        deviation[t] = -p.lam_c * np.minimum(n, w) / w * bar(dist[t])
+    return {k: np.where(mask, v, 0.0) for k, v in
+            (("progress", progress), ("goal", goal), ("deviation", deviation))}
+
+
+def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch):
     """The bench's unfused loop (one jitted call per time step from Python) must be the same
-    work as the fused rollout inside grpo_step: same actions, logits and reward terms."""
-    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
-    key = jax.random.PRNGKey(31)
-    fused = jax.device_get(jax.jit(trainer.grpo_collect)(state, key).transitions)
+    work as the fused rollout inside grpo_step: same actions, logits and reward terms; and
+    the reward terms are those of the recorded distances (checked here in numpy)."""
+    state, key, fused_roll = grpo_batch
+    fused = jax.device_get(fused_roll.transitions)
     loop = jax.device_get(trainer.grpo_collect_loop(state, key).transitions)
     t = CFG.grpo.horizon or CFG.env.max_steps
     b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
@@ -132,6 +230,23 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, bc_run, clip_p
     np.testing.assert_allclose(loop.aux["ref_logits"], fused.aux["ref_logits"], atol=1e-4)
     for name, v in fused.extras.items():
         np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
+    # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
+    goal = np.asarray(fused_roll.final_state.info["episode"].goal, np.float64)  # [B, 3]
+    d_start = np.linalg.norm(np.asarray(fused_roll.start_pose)[:, :3] - goal, axis=-1)
+    d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
+    np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
+    want = _expected_reward_terms(fused, d_start, CFG.reward, CFG.reward_window)
+    for name, v in want.items():
+        np.testing.assert_allclose(fused.extras[name], v, atol=1e-5, err_msg=name)
+    # The batch exercises every term: a STOP inside the radius, a deviation streak, progress
+    # (and the trajectory with the STOP ends there: masked afterwards).
+    assert want["goal"].sum() == CFG.reward.lam_g and (want["deviation"] < 0).any()
+    assert (want["progress"] > 0).any() and (want["progress"] < 0).any()
+    assert not fused.mask.all()
+    np.testing.assert_allclose(fused.extras["path"],
+                               fused.extras["revisit"] + fused.extras["deviation"], atol=1e-6)
+    total = sum(fused.extras[k] for k in ("progress", "goal", "semantic", "path"))
+    np.testing.assert_allclose(fused.extras["total"], total, atol=1e-5)
 
 
 def test_nan_update_is_skipped_and_counted():
@@ -191,19 +306,53 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
 
 def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unseen):
     params0, state, _ = bc_run
-    eps = jax.tree.map(lambda x: x[:CFG.eval.episodes], val_unseen)
-    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), params0, state.params)
+    n = CFG.eval.episodes
+    eps = jax.tree.map(lambda x: x[:n], val_unseen)
+    # Rows: (initial params, no noise), (BC params, no noise), (BC params, noisy).
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b, b]), params0, state.params)
     from s2d_jax.configs import NoiseParams
 
+    noise = NoiseParams(image_sigma=jnp.array([0.0, 0.0, 0.2]),
+                        pose_drift_sigma=jnp.array([0.0, 0.0, 1.0]),
+                        miss_rate=jnp.array([0.0, 0.0, 0.5]),
+                        label_noise=jnp.array([0.0, 0.0, 0.5]))
+    key = jax.random.PRNGKey(6)
+
+    def sweep_row(p, nz):
+        # the evaluation, and what the policy sees at its reset (the same key) and after
+        # one forward 3 m
+        s0 = trainer.reset_batch(jax.random.split(key)[0], eps, nz)
+        s1 = jax.vmap(trainer.env.step)(s0, jnp.ones((n,), jnp.int32))
+        return (trainer.evaluate(p, eps, key, nz), s0.obs.rgb, s0.obs.proposals,
+                s1.obs.pose_est, s1.info["collisions"])
+
     # One compiled sweep over (parameter set, noise level) pairs.
-    noise = NoiseParams(image_sigma=jnp.array([0.0, 0.2]), pose_drift_sigma=jnp.array([0.0, 1.0]),
-                        miss_rate=jnp.array([0.0, 0.5]), label_noise=jnp.array([0.0, 0.5]))
-    sweep = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None, 0)))
-    out = jax.device_get(sweep(stacked, eps, jax.random.PRNGKey(6), noise))
-    assert out["success"].shape == (2, CFG.eval.episodes) and np.all(np.isfinite(out["ne"]))
-    # Row 0 of the sweep (initial params, zero noise) equals a direct evaluation.
-    direct0 = jax.device_get(trainer.evaluate_rollout(params0, eps, jax.random.PRNGKey(6))[0])
-    np.testing.assert_allclose(out["ne"][0], direct0["ne"], rtol=1e-4, atol=1e-3)
+    out, rgb, props, pose_est, coll = jax.device_get(jax.jit(jax.vmap(sweep_row))(stacked, noise))
+    assert out["success"].shape == (3, n) and np.all(np.isfinite(out["ne"]))
+    # Rows 0 and 1 (zero noise) equal direct evaluations of their parameter sets.
+    for row, params in ((0, params0), (1, state.params)):
+        direct = jax.device_get(trainer.evaluate_rollout(params, eps, key)[0])
+        for k in ("ne", "success", "steps"):
+            np.testing.assert_allclose(out[k][row], direct[k], rtol=1e-4, atol=1e-3)
+    # The noise reaches the observations. RGB: x + σ·N(0, 1) clipped to [0, 1], σ = 0.2;
+    # the RMS change is σ where no clipping cuts it, less where it does.
+    np.testing.assert_array_equal(rgb[0], rgb[1])
+    rms = float(np.sqrt(np.mean((rgb[2] - rgb[1]) ** 2)))
+    assert 0.1 < rms < 0.2 * 1.05, rms
+    # Pose estimate after forward 3 m: exactly (3, 0, 0, 0) without drift; with σ = 1 m
+    # per executed action a random walk step is added to every moved episode.
+    moved = coll[1] == 0
+    assert moved.sum() >= n // 2
+    np.testing.assert_allclose(pose_est[1][moved], np.tile([3.0, 0, 0, 0], (moved.sum(), 1)),
+                               atol=1e-4)
+    drift = np.abs(pose_est[2][moved] - pose_est[1][moved])[:, :3]
+    assert (drift.max(-1) > 1e-2).all(), drift
+    # Misses (0.5) and label flips (0.5) change the detector's proposals.
+    assert props.valid[1].any()
+    assert not (np.array_equal(props.valid[2], props.valid[1])
+                and np.array_equal(props.desc[2], props.desc[1]))
+    # ... and the outcome: the same policy flies other paths under noise.
+    assert not np.allclose(out["ne"][2], out["ne"][1], atol=1e-3), out["ne"]
 
 
 def test_minibatch_divisibility_error():
