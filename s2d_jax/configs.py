@@ -496,11 +496,13 @@ AERIALVLN_ENV = EnvConfig(
 )
 
 _PRESETS: dict[str, TrainConfig] = {
-    # 2-core CPU: 6 min 36 s on one machine, 22 min 16 s on a 3.2x slower one (docs/RESULTS.md);
-    # 32x32 views, d_h 64, BC 700 x 8 expert episodes.
+    # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
+    # BC through stored carries: on 2 cores a batch of 16 expert episodes cost about 1.2x a
+    # batch of 8 (a step's fixed cost dominates), against about 2x with the recurrent replay,
+    # so BC sees 11,200 expert episodes instead of 5,600 in about the same time.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
-        bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40),
+        bc=BCConfig(steps=700, batch=16, lr=3e-3, horizon=40, replay="stored"),
         grpo=GRPOConfig(iterations=20, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40),
         eval=EvalConfig(episodes=64),

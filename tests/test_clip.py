@@ -120,8 +120,8 @@ def test_load_errors_name_the_path(params, tmp_path):
 def test_bad_config():
     with pytest.raises(ValueError, match="text_width"):
         clip.init_clip(jax.random.PRNGKey(0), ClipConfig(text_width=10), VOCAB, HW, N)
-    with pytest.raises(ValueError, match="ClipConfig.compute_dtype='float16'"):
-        clip.check_clip_config(ClipConfig(compute_dtype="float16"))
+    with pytest.raises(ValueError, match="ClipConfig.compute_dtype must be one of"):
+        ClipConfig(compute_dtype="float16")
 
 
 def test_bfloat16_image_encoder_close_to_float32(params):

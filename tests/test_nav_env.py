@@ -1,5 +1,7 @@
 """Env invariants: compile once, shapes, no NaN, action semantics, collisions, episode end."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -29,7 +31,10 @@ def fns(env):
 
 @pytest.fixture(scope="module")
 def episodes(env):
-    return tasks.make_split("val_unseen", B, env.config)
+    # Episodes whose routes fit the default 100-step limit (a route valid for this env's
+    # 6-step limit rarely exists, and make_split refuses invalid ones); the invariants below
+    # only need real scenes, starts and instructions.
+    return tasks.make_split("val_unseen", B, dataclasses.replace(env.config, max_steps=100))
 
 
 ZERO_NOISE = jax.tree.map(lambda x: jnp.full(B, x, jnp.float32), NoiseParams())

@@ -355,15 +355,53 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
     assert not np.allclose(out["ne"][2], out["ne"][1], atol=1e-3), out["ne"]
 
 
-def test_minibatch_divisibility_error():
-    bad = dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo, episodes_per_iter=3,
-                                                            minibatches=2))
-    with pytest.raises(ValueError, match="divisible"):
-        make_train(bad)
+def test_bad_grpo_config_never_reaches_the_trainer():
+    """The config itself refuses (tests/test_configs.py tries every rule), so make_train
+    is never called with it."""
+    with pytest.raises(ValueError, match="GRPOConfig.episodes_per_iter must be divisible"):
+        dataclasses.replace(CFG.grpo, episodes_per_iter=3, minibatches=2)
+    with pytest.raises(ValueError, match="GRPOConfig.replay must be one of"):
+        dataclasses.replace(CFG.grpo, replay="parallel")
 
 
-def test_unknown_replay_error():
-    bad = dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo, replay="parallel"))
-    with pytest.raises(ValueError, match="grpo.replay='parallel'"):
-        make_train(bad)
+def test_stored_bc_step_has_the_recurrent_signature(trainer, bc_run):
+    """bc.replay="stored" (the quick preset's BC) traces to a step with the same state and
+    metrics as the recurrent one; its logits equal the recurrent replay's at the rollout's
+    parameters (tests/test_policy.py, stored replay) and the quick preset runs it end to end."""
+    stored = make_train(dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc,
+                                                                        replay="stored")))
+    state = stored.bc_init(bc_run[0], jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.bc_step, state, key),
+                                                  jax.eval_shape(trainer.bc_step, state, key))
 
+
+
+def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, bc_run, clip_params):
+    """train/sr (GRPO) and evaluation use one success definition, the OpenFly protocol's:
+    the final position within the success radius (3-D, strict), STOP or not. STOP inside
+    the radius, what r_goal pays, is reported apart as train/stop_in_goal."""
+    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    key = jax.random.PRNGKey(31)
+    roll = jax.jit(trainer.grpo_collect)(state, key)
+    _, m = trainer.grpo_update(state, roll, key)
+    roll, m = jax.device_get((roll, m))
+    # By hand: the position after the last action taken, its 3-D distance to the goal.
+    t, pose = roll.num_steps, np.asarray(roll.transitions.pose)  # [T, B, 4]
+    start = np.asarray(roll.start_pose)
+    final = np.where((t > 0)[:, None], pose[np.maximum(t - 1, 0), np.arange(len(t)), :3],
+                     start[:, :3])
+    goal = np.asarray(roll.final_state.info["episode"].goal)
+    ne = np.linalg.norm(final - goal, axis=-1)
+    sr = 100.0 * np.mean(ne < CFG.env.success_radius)
+    assert float(m["train/sr"]) == pytest.approx(sr, abs=1e-4)
+    stopped = np.asarray(roll.final_state.info["stopped"])
+    sig = 100.0 * np.mean(stopped & (ne <= CFG.env.success_radius))
+    assert float(m["train/stop_in_goal"]) == pytest.approx(sig, abs=1e-4)
+    # The evaluation's per-episode metrics of the same positions give the same SR.
+    from s2d_jax.envs.metrics import episode_metrics
+    from s2d_jax.rl.rollout import positions
+
+    per = jax.vmap(lambda p, n, g: episode_metrics(p, n, g, protocol="openfly"))(
+        positions(roll), roll.num_steps, goal)
+    assert 100.0 * float(np.mean(per["success"])) == pytest.approx(sr, abs=1e-4)

@@ -84,7 +84,7 @@ def sharded_episodes(trainer, cfg, key):
     """Start positions of a reset batch as the sharded trainer lays it out."""
     from s2d_jax.envs import tasks
 
-    eps = tasks.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)
+    eps = tasks.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)[0]
     return trainer.reset_batch(key, eps).info["pose"]
 
 
