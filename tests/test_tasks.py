@@ -227,12 +227,11 @@ def test_simulate_blocks_moves_into_boxes():
 
 
 def test_bad_task_config():
-    bad = dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_subgoals=3, max_subgoals=2))
-    with pytest.raises(ValueError, match="min_subgoals"):
-        tasks.make_split("train", 2, bad)
-    bad = dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_start_goal=10.0))
-    with pytest.raises(ValueError, match="min_start_goal"):
-        tasks.sample_episode(jax.random.PRNGKey(0), bad)
+    """A task config that admits no route is refused when it is built, before sampling."""
+    with pytest.raises(ValueError, match="TaskConfig.max_subgoals must be >= 3"):
+        TaskConfig(min_subgoals=3, max_subgoals=2)
+    with pytest.raises(ValueError, match="TaskConfig.min_start_goal must be >= EnvConfig"):
+        dataclasses.replace(OPENFLY_ENV, task=TaskConfig(min_start_goal=10.0))
 
 
 def _check_route_rules(cfg, eps):

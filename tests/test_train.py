@@ -204,7 +204,9 @@ def _expected_reward_terms(tr, d_start, p, w):
     big_d = np.maximum(d_start, p.eps_n)  # D = max(d(s_1, g), ε_n)
     bar = lambda d: np.clip(d / big_d, 0.0, 1.0)
     progress = p.lam_p * (bar(d_t) - bar(dist))
-    goal = np.where((np.asarray(tr.action) == 0) & (dist <= p.eps_g), p.lam_g, 0.0)
+    # ε_g is the env's success radius (the paper's definition of the goal term)
+    eps_g = CFG.env.success_radius
+    goal = np.where((np.asarray(tr.action) == 0) & (dist <= eps_g), p.lam_g, 0.0)
     deviation = np.zeros_like(dist)
     n = np.zeros(dist.shape[1])
     for t in range(dist.shape[0]):  # n_{t+1} = n_t + 1 if d_{t+1} > d_t + ε_d, else 0
