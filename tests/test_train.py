@@ -105,11 +105,17 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
 
 
 @pytest.fixture(scope="module")
-def grpo_batch(trainer, bc_run, clip_params):
+def fused_collect(trainer):
+    """The fused GRPO rollout, jitted once for the module."""
+    return jax.jit(trainer.grpo_collect)
+
+
+@pytest.fixture(scope="module")
+def grpo_batch(trainer, bc_run, clip_params, fused_collect):
     """A GRPO state at the BC parameters and one fused rollout of it (2 groups × 2)."""
     state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(31)
-    return state, key, jax.jit(trainer.grpo_collect)(state, key)
+    return state, key, fused_collect(state, key)
 
 
 def _objective_at(trainer, state, params, roll, key):
@@ -216,11 +222,16 @@ def _expected_reward_terms(tr, d_start, p, w):
             (("progress", progress), ("goal", goal), ("deviation", deviation))}
 
 
-def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch):
+def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fused_collect):
     """The bench's unfused loop (one jitted call per time step from Python) must be the same
     work as the fused rollout inside grpo_step: same actions, logits and reward terms; and
-    the reward terms are those of the recorded distances (checked here in numpy)."""
-    state, key, fused_roll = grpo_batch
+    the reward terms are those of the recorded distances (checked here in numpy). Key 38
+    draws a batch with one STOP inside the radius, a deviation streak and progress of both
+    signs (found by trying keys on the development machine; another CPU's float order may
+    need another key for the coverage assertion below, not for the equalities)."""
+    state, _, _ = grpo_batch
+    key = jax.random.PRNGKey(38)
+    fused_roll = fused_collect(state, key)
     fused = jax.device_get(fused_roll.transitions)
     loop = jax.device_get(trainer.grpo_collect_loop(state, key).transitions)
     t = CFG.grpo.horizon or CFG.env.max_steps
@@ -379,13 +390,13 @@ def test_stored_bc_step_has_the_recurrent_signature(trainer, bc_run):
 
 
 
-def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, bc_run, clip_params):
+def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, fused_collect):
     """train/sr (GRPO) and evaluation use one success definition, the OpenFly protocol's:
     the final position within the success radius (3-D, strict), STOP or not. STOP inside
     the radius, what r_goal pays, is reported apart as train/stop_in_goal."""
-    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
-    key = jax.random.PRNGKey(31)
-    roll = jax.jit(trainer.grpo_collect)(state, key)
+    state, _, _ = grpo_batch
+    key = jax.random.PRNGKey(38)  # the batch with a STOP inside the radius (see above)
+    roll = fused_collect(state, key)
     _, m = trainer.grpo_update(state, roll, key)
     roll, m = jax.device_get((roll, m))
     # By hand: the position after the last action taken, its 3-D distance to the goal.
@@ -396,6 +407,7 @@ def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, bc_run, clip_
     goal = np.asarray(roll.final_state.info["episode"].goal)
     ne = np.linalg.norm(final - goal, axis=-1)
     sr = 100.0 * np.mean(ne < CFG.env.success_radius)
+    assert sr > 0.0  # not vacuous: at least one of the 4 trajectories ends in the radius
     assert float(m["train/sr"]) == pytest.approx(sr, abs=1e-4)
     stopped = np.asarray(roll.final_state.info["stopped"])
     sig = 100.0 * np.mean(stopped & (ne <= CFG.env.success_radius))
