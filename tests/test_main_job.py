@@ -165,3 +165,22 @@ def test_precompiler_compiles_ahead_and_reraises_in_the_caller(caplog):
     off = Precompiler(False)
     off.submit("f", f, lambda: pytest.fail("a disabled precompiler builds no arguments"))
     off.wait("f")
+
+
+def test_grpo_from_bc_reproduces_the_runs_grpo_and_evaluation(full_run, tmp_path):
+    """experiments.grpo_from_bc with no overrides reruns the run's GRPO stage from its BC and
+    CLIP checkpoints with the run's keys, so its evaluation equals the run's results.json;
+    a variant that changes a reward weight is accepted, an unknown key is one error."""
+    from experiments import grpo_from_bc
+
+    run_dir, results = full_run
+    out = tmp_path / "variants.json"
+    assert grpo_from_bc.main([run_dir, "--variant", "same", "--splits", "val_unseen",
+                              "--json", str(out)]) == 0
+    rec = json.loads(out.read_text())["same"]
+    for k in ("ne", "sr", "osr", "spl", "episodes"):
+        assert rec["eval"]["val_unseen"][k] == pytest.approx(results["val_unseen"][k],
+                                                             abs=1e-3), k
+        assert rec["bc_eval"]["val_unseen"][k] == pytest.approx(
+            results["baselines"]["bc"]["val_unseen"][k], abs=1e-3), k
+    assert grpo_from_bc.main([run_dir, "--variant", "bad:reward.lam_x=1"]) == 2
