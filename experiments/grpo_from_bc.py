@@ -76,13 +76,13 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
 
     from s2d_jax.envs import language, tasks
     from s2d_jax.envs.metrics import summarize
+    from s2d_jax.experiment import stage_keys
     from s2d_jax.rl import clip
     from s2d_jax.rl.checkpoint import Checkpointer
     from s2d_jax.rl.train import make_train
 
-    # The main job's keys (s2d_jax.experiment.run): the same GRPO and evaluation streams.
-    root = jax.random.PRNGKey(cfg.seed)
-    _, k_init, k_bc, k_grpo, k_eval = (jax.random.fold_in(root, i) for i in range(5))
+    # The main job's keys: the same GRPO and evaluation streams.
+    _, k_init, k_bc, k_grpo, k_eval = stage_keys(cfg.seed)
     trainer = make_train(cfg)
     params0 = trainer.init_params(k_init)
     bc_state, _ = Checkpointer(os.path.join(run_dir, "ckpt", "bc"), saved_json).restore(

@@ -480,14 +480,6 @@ def check_model_env(c: ModelConfig, env: EnvConfig) -> None:
 
 # ----------------------------------------------------------------------------- presets
 
-def validate_env_config(cfg: EnvConfig) -> EnvConfig:
-    """Check ``cfg`` again (``EnvConfig.__post_init__`` already did at construction)."""
-    cfg.__post_init__()
-    for sec in (cfg.scene, cfg.camera, cfg.perception, cfg.uav, cfg.task):
-        sec.__post_init__()
-    return cfg
-
-
 OPENFLY_ENV = EnvConfig()
 AERIALVLN_ENV = EnvConfig(
     preset="aerialvln", protocol="aerialvln", max_steps=500,

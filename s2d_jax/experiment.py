@@ -142,6 +142,12 @@ class Precompiler:
             self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+def stage_keys(seed: int) -> tuple:
+    """The run's root keys (clip, init, bc, grpo, eval): fold_in(PRNGKey(seed), i)."""
+    root = jax.random.PRNGKey(seed)
+    return tuple(jax.random.fold_in(root, i) for i in range(5))
+
+
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         progress: bool = True, precompile: bool | None = None) -> dict:
     """Run the requested stages in ``run_dir``; returns the results dict.
@@ -166,8 +172,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         json.dump(cfg_json, f, indent=2, default=float)
     cfg_json = json.loads(json.dumps(cfg_json, default=float))
     logger = RunLogger(run_dir, resume)
-    root = jax.random.PRNGKey(config.seed)
-    k_clip, k_init, k_bc, k_grpo, k_eval = (jax.random.fold_in(root, i) for i in range(5))
+    k_clip, k_init, k_bc, k_grpo, k_eval = stage_keys(config.seed)
     trainer = make_train(config)  # cached: a resumed run in this process reuses its steps
     env_cfg = config.env
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}

@@ -2,7 +2,7 @@
 
 import pytest
 
-from s2d_jax.configs import EnvConfig, apply_overrides, preset, to_dict, validate_env_config
+from s2d_jax.configs import EnvConfig, apply_overrides, preset, to_dict
 from s2d_jax.envs import make_config
 
 
@@ -49,7 +49,7 @@ def test_bad_overrides_name_the_key(overrides, message):
 ])
 def test_bad_env_config(overrides, message):
     with pytest.raises(ValueError, match=message):
-        validate_env_config(apply_overrides(EnvConfig(), overrides))
+        apply_overrides(EnvConfig(), overrides)
 
 
 def test_registry_names_and_errors():

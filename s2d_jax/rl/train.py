@@ -331,10 +331,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         # train/sr is the benchmark's SR (the protocol's final-position test, STOP or not),
         # computed by the same function evaluation uses; train/stop_in_goal is what r_goal
         # pays for: STOP executed within the success radius.
-        ep = roll.final_state.info["episode"]
-        per = jax.vmap(lambda p, n, gl: env_metrics.episode_metrics(
-            p, n, gl, protocol=env_cfg.protocol, success_radius=env_cfg.success_radius))(
-            rollout.positions(roll), roll.num_steps, ep.goal)
+        per = score(roll, roll.final_state.info["episode"], with_reference=False)
         stop_in_goal = roll.final_state.info["stopped"] & (
             roll.final_state.info["dist"] <= env_cfg.success_radius)
         out.update({"train/return": jnp.mean(returns), "train/return_std": jnp.std(returns),
@@ -346,17 +343,20 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         return state, out
 
     # ------------------------------------------------------------------ evaluation
+    def score(roll, episodes, with_reference=True):
+        """Per-episode protocol metrics ``{name: [B]}`` of a rollout: the one success test
+        that evaluation and ``train/sr`` share (nDTW/SDTW need the reference)."""
+        ref = (episodes.reference, episodes.reference_len) if with_reference else ()
+        fn = lambda p, n, gl, *r: env_metrics.episode_metrics(
+            p, n, gl, *r, protocol=env_cfg.protocol, success_radius=env_cfg.success_radius)
+        return jax.vmap(fn)(rollout.positions(roll), roll.num_steps, episodes.goal, *ref)
+
     def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None):
         """(per-episode benchmark metrics ``{name: [B]}``, the rollout) of ``agent``."""
         key_reset, key_roll = jax.random.split(key)
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
-        path = rollout.positions(roll)
-        per = jax.vmap(lambda p, n, gl, r, rl: env_metrics.episode_metrics(
-            p, n, gl, r, rl, protocol=env_cfg.protocol,
-            success_radius=env_cfg.success_radius))(
-            path, roll.num_steps, episodes.goal, episodes.reference, episodes.reference_len)
-        per = dict(per, steps=roll.num_steps.astype(jnp.float32),
+        per = dict(score(roll, episodes), steps=roll.num_steps.astype(jnp.float32),
                    collisions=roll.final_state.info["collisions"].astype(jnp.float32))
         return per, roll
 
