@@ -13,6 +13,16 @@ best of ``--repeats`` timed runs after a warm-up):
 * ``rollout_agent_steps_per_s`` policy + env steps inside one ``lax.scan`` rollout
 * ``grpo_agent_steps_per_s``    the fused GRPO iteration (rollout and update), agent steps/s
 * ``unfused_agent_steps_per_s`` the same work as a Python loop of per-step jitted calls
+  (a diagnostic: at card-filling batches per-step dispatch is a small share)
+* ``grpo_collect_s`` / ``grpo_update_s`` the GRPO iteration's two phases timed apart
+  (the rollout with π_old, π_ref and the reward; the E × minibatch update)
+
+``--roofline`` adds, per phase (env step, policy step, reward, rollout step, update), the
+FLOPs and bytes that XLA's cost analysis of the compiled program reports, per agent step,
+and the fraction of the card's memory bandwidth and bf16 rate the measured time reaches
+(``roofline`` in the JSON). XLA's cost analysis counts a loop body once, so each phase is
+analysed as one un-looped step: the env, policy and reward phases as one vmapped call;
+the update as its minibatch body (counted once by XLA) times epochs × minibatches.
 
 Absolute numbers mean something only on a GPU; on CPU quote ratios.
 """
@@ -35,6 +45,29 @@ from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.encoders import DTYPES
 
 ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
+
+# H100 SXM peaks (NVIDIA datasheet): HBM3 bandwidth and dense bf16 tensor-core rate.
+PEAK_BYTES_PER_S = 3.35e12
+PEAK_BF16_FLOPS = 989e12
+
+
+def cost(fn, *args) -> dict:
+    """FLOPs and bytes accessed of ``jit(fn)(*args)`` as XLA's cost analysis counts them
+    (loop bodies once)."""
+    c = jax.jit(fn).lower(*args).compile().cost_analysis()
+    c = c[0] if isinstance(c, (list, tuple)) else c
+    return {"flops": float(c.get("flops", 0.0)), "bytes": float(c.get("bytes accessed", 0.0))}
+
+
+def roofline_row(c: dict, per: int, steps_per_s: float | None) -> dict:
+    """Per-agent-step FLOPs/bytes of a program over ``per`` agent steps, and, given the
+    measured rate, the fraction of the peak bandwidth and bf16 rate it reaches."""
+    row = {"flops_per_step": c["flops"] / per, "bytes_per_step": c["bytes"] / per}
+    if steps_per_s:
+        row["steps_per_s"] = steps_per_s
+        row["frac_bandwidth"] = row["bytes_per_step"] * steps_per_s / PEAK_BYTES_PER_S
+        row["frac_bf16"] = row["flops_per_step"] * steps_per_s / PEAK_BF16_FLOPS
+    return row
 
 
 def _time(fn, *args, repeats: int = 3) -> float:
@@ -89,7 +122,7 @@ def bench_render(cfg, b, steps, repeats):
     return b * steps / _time(run, scenes, poses, repeats=repeats)
 
 
-def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
+def bench_env(cfg, b, steps, repeats, dynamics="kinematic", roof: dict | None = None):
     env = NavEnv(dataclasses.replace(cfg.env, dynamics=dynamics, max_steps=10**6))
     state = _batch_states(env, b, jax.random.PRNGKey(1))
     n = actions.num_actions(cfg.env.preset)
@@ -106,10 +139,14 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
         s, used = jax.lax.scan(body, state, jax.random.split(key, steps))
         return s.info["pose"], used
 
-    return b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
+    per_s = b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
+    if roof is not None:
+        a = jnp.ones((b,), jnp.int32)
+        roof[f"env_step_{dynamics}"] = roofline_row(cost(jax.vmap(env.step), state, a), b, per_s)
+    return per_s
 
 
-def bench_policy(cfg, b, steps, repeats, profile: str | None = None):
+def bench_policy(cfg, b, steps, repeats, profile: str | None = None, roof: dict | None = None):
     from s2d_jax.models.policy import make_policy
 
     env = NavEnv(cfg.env)
@@ -134,13 +171,45 @@ def bench_policy(cfg, b, steps, repeats, profile: str | None = None):
         return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.float32))[1]
 
     per_s = b * steps / _time(run, params, carry, state.obs, repeats=repeats)
+    if roof is not None:
+        roof["policy_step"] = roofline_row(cost(step, params, carry, state.obs), b, per_s)
     if profile:
         from experiments.profile import profile_breakdown
         profile_breakdown("policy", run, lambda: (params, carry, state.obs), profile)
     return per_s
 
 
-def bench_training(cfg, which, repeats, devices: int | None = None, profile: str | None = None):
+def _reward_cost(cfg, clip_params, b: int) -> dict:
+    """Cost of one step of the composite reward for ``b`` trajectories: ψ_I of the new
+    view and ``rewards.composite_reward`` (the GRPO rollout's step hook)."""
+    import functools
+
+    from s2d_jax.rl import clip, rewards
+
+    cam = cfg.env.camera
+    rgb = jnp.full((b, cam.height, cam.width, 3), 0.5, jnp.float32)
+    enc = jax.vmap(functools.partial(clip.encode_image, compute_dtype=cfg.clip.compute_dtype),
+                   in_axes=(None, 0))
+    emb0 = enc(clip_params, rgb)
+    pos = jnp.zeros((b, 3))
+    rstate = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0, 0))(
+        cfg.reward_window, emb0.shape[-1], pos, emb0, emb0)
+    step = jax.vmap(functools.partial(rewards.composite_reward, window=cfg.reward_window,
+                                      eps_g=cfg.env.success_radius,
+                                      semantic=cfg.semantic_reward),
+                    in_axes=(0,) * 9 + (None,))
+    t = jnp.full((b,), 2, jnp.int32)
+    d = jnp.full((b,), 50.0)
+
+    def fn(clip_params, rgb, rstate, d, pos, txt):
+        emb = enc(clip_params, rgb)
+        return step(rstate, t, t < 0, d, d - 1.0, d, pos, emb, txt, cfg.reward)
+
+    return cost(fn, clip_params, rgb, rstate, d, pos, emb0)
+
+
+def bench_training(cfg, which, repeats, devices: int | None = None, profile: str | None = None,
+                   roof: dict | None = None):
     """Fused rollout, fused GRPO step and the unfused per-step loop, agent steps/s.
 
     With ``devices`` the GRPO step is sharded over a mesh of that many devices (batch
@@ -182,6 +251,36 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
                         repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
+        # The two phases apart (same sizes): the update's cost as a multiple of the rollout's.
+        st = trainer.grpo_init(params, clip_params, key)
+        collect = jax.jit(trainer.grpo_collect)
+        t_collect = _time(collect, st, key, repeats=repeats)
+        roll = collect(st, key)
+        t_update = _time(trainer.grpo_update, st, roll, key, repeats=repeats)
+        out.update(grpo_collect_s=t_collect, grpo_update_s=t_update,
+                   grpo_update_over_collect=t_update / t_collect)
+        if roof is not None:
+            n_updates = cfg.grpo.epochs * cfg.grpo.minibatches
+            c = cost(trainer.grpo_update, st, roll, key)
+            c = {k: v * n_updates for k, v in c.items()}
+            roof["update"] = roofline_row(c, agent_steps, agent_steps / t_update)
+            roof["reward"] = roofline_row(_reward_cost(cfg, clip_params, g * m), g * m, None)
+            # One rollout step is π_θ and π_ref (two policy steps), the env step and the
+            # reward. XLA's figure for the whole collect program counts the scanned step once
+            # but adds the episode sampling and reset before the scan, so where the parts were
+            # measured the row is their sum; else the collect program's figure over G·M.
+            parts = ("policy_step", "env_step_kinematic", "reward")
+            if all(k in roof for k in parts):
+                w = {"policy_step": 2, "env_step_kinematic": 1, "reward": 1}
+                c = {f: sum(w[k] * roof[k][f + "_per_step"] for k in parts)
+                     for f in ("flops", "bytes")}
+                roof["rollout_step"] = dict(roofline_row(c, 1, agent_steps / t_collect),
+                                            source="sum of 2 policy steps, env step, reward")
+            else:
+                roof["rollout_step"] = dict(
+                    roofline_row(cost(trainer.grpo_collect, st, key), g * m,
+                                 agent_steps / t_collect),
+                    source="collect program (one scanned step plus the reset before it)")
         if profile:  # grpo_step donates its state: a fresh copy for each traced call
             from experiments.profile import profile_breakdown
             profile_breakdown("grpo", trainer.grpo_step,
@@ -236,6 +335,9 @@ def main(argv=None):
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="after timing policy/grpo, trace one more call into DIR and write "
                         "the device time per named scope (experiments/profile.py)")
+    p.add_argument("--roofline", action="store_true",
+                   help="add XLA's FLOPs/bytes per agent step of each phase and the fraction "
+                        "of the H100's bandwidth and bf16 rate reached")
     p.add_argument("--devices", type=int, default=None,
                    help="shard the GRPO step over this many devices (data parallel)")
     args = p.parse_args(argv)
@@ -253,7 +355,9 @@ def main(argv=None):
     grpo_over = {k: v for k, v in grpo_over.items() if v}
     if grpo_over:
         env = dataclasses.replace(cfg.env, max_steps=args.horizon or cfg.env.max_steps)
-        cfg = dataclasses.replace(cfg, grpo=dataclasses.replace(cfg.grpo, **grpo_over), env=env)
+        bc_cfg = dataclasses.replace(cfg.bc, horizon=min(cfg.bc.horizon, env.max_steps))
+        cfg = dataclasses.replace(cfg, grpo=dataclasses.replace(cfg.grpo, **grpo_over), env=env,
+                                  bc=bc_cfg)
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "batch": args.batch, "image": args.image, "objects": args.objects,
            "history": args.history, "d_h": args.d_h, "dtype": args.dtype,
@@ -264,16 +368,20 @@ def main(argv=None):
            "replay": cfg.grpo.replay,
            "devices": args.devices or 1}
     b, s, r = args.batch, args.steps, args.repeats
+    roof = {} if args.roofline else None
+    if roof is not None:
+        res["roofline"] = roof
     runners = {
         "render": lambda: {"render_frames_per_s": bench_render(cfg, b, s, r)},
-        "env": lambda: {"env_steps_per_s": bench_env(cfg, b, s, r)},
+        "env": lambda: {"env_steps_per_s": bench_env(cfg, b, s, r, roof=roof)},
         "mjx": lambda: {"env_steps_per_s_mjx": bench_env(cfg, args.mjx_batch or b, s, r,
-                                                         "mjx")},
-        "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r, args.profile)},
+                                                         "mjx", roof=roof)},
+        "policy": lambda: {"policy_steps_per_s": bench_policy(cfg, b, s, r, args.profile,
+                                                              roof=roof)},
     }
     for name in ("rollout", "grpo", "unfused"):
         runners[name] = lambda name=name: bench_training(cfg, [name], r, args.devices,
-                                                         args.profile)
+                                                         args.profile, roof=roof)
     def save():  # after every section, so a run stopped at its time limit keeps the rest
         if args.json:
             with open(args.json, "w") as f:
