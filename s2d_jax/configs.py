@@ -362,11 +362,16 @@ class BCConfig:
     # steps as one batch, the gradient through the current step only (rl/bc.py). With the
     # policy running anyway, DAgger mixing (dagger_beta > 0) costs nothing extra there.
     replay: str = "recurrent"
+    # Inflection weighting (Krantz et al., VLN-CE 2020): a step whose expert action differs
+    # from the previous step's (every turn onset and every STOP) weighs this much in the
+    # loss. 1.0 is the paper's plain L_BC; rl/bc.py, inflection_weights.
+    inflection_weight: float = 1.0
 
     def __post_init__(self):
         _one_of(self.replay, GRPO_REPLAYS, "BCConfig.replay")
         _at_least(self, "steps batch", 1)
         _at_least(self, "horizon schedule_steps", 0)
+        _at_least(self, "inflection_weight", 1.0)
         _positive(self, "lr")
         _in_range(self, "dagger_beta", 0.0, 1.0)
 

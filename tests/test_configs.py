@@ -147,6 +147,7 @@ BAD_VALUES = [
     ("bc.batch", 0, "BCConfig.batch"),
     ("bc.lr", -1e-3, "BCConfig.lr"),
     ("bc.dagger_beta", 1.5, "BCConfig.dagger_beta"),
+    ("bc.inflection_weight", 0.5, "BCConfig.inflection_weight"),
     ("bc.horizon", -1, "BCConfig.horizon"),
     ("bc.horizon", 500, "bc.horizon"),
     ("grpo.iterations", 0, "GRPOConfig.iterations"),

@@ -67,9 +67,25 @@ def stored_logits(policy, params, carries, obs: Observation, view=None) -> jnp.n
     return logits.astype(jnp.float32).reshape((t, b) + logits.shape[1:])
 
 
+def inflection_weights(labels: jnp.ndarray, weight) -> jnp.ndarray:
+    """Per-step loss weights ``[T, B]`` of inflection weighting (Krantz et al. 2020).
+
+    labels ``[T, B]`` expert actions. Step t weighs ``weight`` where a*_t ≠ a*_{t−1}
+    (t = 0 counts as a change), else 1. On our routes most expert actions repeat the one
+    before (forward, forward, ...), so plain cloning learns the rare decisions — a turn's
+    onset, the STOP at the goal — last; this is where the learner's errors compound.
+    ``weight`` 1 gives the paper's unweighted L_BC.
+    """
+    changed = jnp.concatenate([jnp.ones_like(labels[:1], bool), labels[1:] != labels[:-1]], 0)
+    return jnp.where(changed, jnp.asarray(weight, jnp.float32), 1.0)
+
+
 def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray,
-            carries=None, view=None):
-    """Masked mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``.
+            carries=None, view=None, inflection_weight=1.0):
+    """Masked (weighted) mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``.
+
+    With ``inflection_weight`` > 1 each live step weighs :func:`inflection_weights` and the
+    loss is Σ w·nll / Σ w; ``bc/accuracy`` stays the unweighted per-step accuracy.
 
     Without ``carries`` the policy is replayed through its carry from the first frame
     (:func:`replay_logits`, exact, T sequential steps, the gradient through the whole
@@ -84,6 +100,7 @@ def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.nda
     nll = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
     w = mask.astype(jnp.float32)
     n = jnp.maximum(w.sum(), 1.0)
-    loss = (nll * w).sum() / n
+    wl = w * inflection_weights(labels, inflection_weight)
+    loss = (nll * wl).sum() / jnp.maximum(wl.sum(), 1.0)
     acc = ((jnp.argmax(logits, -1) == labels) * w).sum() / n
     return loss, {"bc/loss": loss, "bc/accuracy": acc, "bc/steps": w.sum()}

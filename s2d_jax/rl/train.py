@@ -175,7 +175,8 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         carries = tr.aux["carry"] if stored else None
         view = (tr.aux["phi"], tr.aux["phi_ok"]) if "phi" in tr.aux else None
         (loss, m), grads = jax.value_and_grad(
-            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view),
+            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view,
+                                 b_cfg.inflection_weight),
             has_aux=True)(state.params)
         state, ok = guarded_update(bc_opt, state, loss, grads)
         state = state.replace(step=state.step + 1)
