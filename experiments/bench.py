@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from s2d_jax.configs import GRPO_REPLAYS, CameraConfig, SceneConfig, preset
-from s2d_jax.envs import actions, camera, scene, tasks
+from s2d_jax.envs import actions, camera, scene, splits
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.encoders import DTYPES
 
@@ -61,7 +61,7 @@ def _config(args):
 
 # Jitted: run eagerly, vmapped route sampling dispatches (and compiles) primitive by
 # primitive, which costs tens of seconds before anything is timed.
-_sample_episodes = jax.jit(tasks.sample_split_episodes, static_argnums=(1, 2, 3))
+_sample_episodes = jax.jit(splits.sample_split_episodes, static_argnums=(1, 2, 3))
 
 
 def _batch_states(env: NavEnv, b: int, key):

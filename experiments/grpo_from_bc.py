@@ -74,7 +74,8 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
     import jax
     import numpy as np
 
-    from s2d_jax.envs import language, tasks
+    from s2d_jax.envs import language
+    from s2d_jax.envs import splits as env_splits
     from s2d_jax.envs.metrics import summarize
     from s2d_jax.experiment import stage_keys
     from s2d_jax.rl import clip
@@ -99,8 +100,8 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
         hist.append({k: float(v) for k, v in jax.device_get(m).items()})
     rec = {"grpo_s": round(time.time() - t0, 1), "eval": {}, "bc_eval": {}}
     for split in splits:
-        eps = tasks.make_split(split, episodes or cfg.eval.episodes, cfg.env)
-        k = jax.random.fold_in(k_eval, tasks.SPLITS.index(split))
+        eps = env_splits.make_split(split, episodes or cfg.eval.episodes, cfg.env)
+        k = jax.random.fold_in(k_eval, env_splits.SPLITS.index(split))
         rec["eval"][split] = summarize(jax.device_get(trainer.evaluate(state.params, eps, k)))
         rec["bc_eval"][split] = summarize(jax.device_get(
             trainer.evaluate(bc_state.params, eps, k)))

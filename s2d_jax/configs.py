@@ -32,7 +32,7 @@ from flax import struct
 ACTION_PRESETS = ("openfly", "aerialvln")
 DYNAMICS = ("kinematic", "mjx")
 PROTOCOLS = ("openfly", "aerialvln")
-SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/tasks.py
+SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/splits.py
 COMPUTE_DTYPES = ("float32", "bfloat16")  # models.encoders.DTYPES maps them to jnp dtypes
 GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored_logits
 SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from s2d_jax import viz
 from s2d_jax.configs import TrainConfig, to_dict
-from s2d_jax.envs import language, tasks
+from s2d_jax.envs import language, splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
 from s2d_jax.rl import clip, rollout
@@ -176,7 +176,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     trainer = make_train(config)  # cached: a resumed run in this process reuses its steps
     env_cfg = config.env
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
-    val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
+    val_small = splits.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
     cam = env_cfg.camera
     clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
                                language.default_vocabulary().size, (cam.height, cam.width),
@@ -213,8 +213,8 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
 
         @functools.cache  # the episodes are built once, for both evaluation programs
         def eval_args():
-            return (tasks.make_split(split, config.eval.episodes, config.env),
-                    jax.random.fold_in(k_eval, tasks.SPLITS.index(split)))
+            return (splits.make_split(split, config.eval.episodes, config.env),
+                    jax.random.fold_in(k_eval, splits.SPLITS.index(split)))
 
         pre.submit("eval", trainer.evaluate_rollout, lambda: (params0, *eval_args()))
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
@@ -331,8 +331,8 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
     results: dict = {"baselines": {b: {} for b in BASELINES}}
     rollouts = {}
     for split in tqdm(list(config.eval.splits), desc="eval", disable=not progress):
-        episodes = tasks.make_split(split, config.eval.episodes, config.env)
-        k = jax.random.fold_in(key, tasks.SPLITS.index(split))
+        episodes = splits.make_split(split, config.eval.episodes, config.env)
+        k = jax.random.fold_in(key, splits.SPLITS.index(split))
         per, roll = trainer.evaluate_rollout(params, episodes, k)
         rollouts[split] = (episodes, per, roll)
         results[split] = summarize(jax.device_get(per))

@@ -196,13 +196,13 @@ def test_make_clip_batch(views):
 
 def test_view_pose_in_a_street():
     from s2d_jax.configs import EnvConfig
-    from s2d_jax.envs import tasks
+    from s2d_jax.envs import splits
 
     env = EnvConfig()
     sc = env.scene
 
     def pose(k):
-        return clip.sample_view_pose(k, tasks.scene_from_seed(0, env), env)
+        return clip.sample_view_pose(k, splits.scene_from_seed(0, env), env)
 
     poses = np.asarray(jax.jit(jax.vmap(pose))(jax.random.split(jax.random.PRNGKey(0), 64)))
     off = lambda c: np.abs(c - np.round(c / sc.pitch) * sc.pitch)  # distance to a centre line

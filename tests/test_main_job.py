@@ -9,7 +9,7 @@ import pytest
 
 from experiments import grpo_openfly
 from s2d_jax.configs import apply_overrides, preset
-from s2d_jax.envs import tasks
+from s2d_jax.envs import splits as env_splits
 from s2d_jax.experiment import BASELINES, run
 
 # The smoke preset as it is (the trainer tests compile the same programs), one eval split.
@@ -102,7 +102,7 @@ def test_smoke_results_are_what_the_configuration_implies(full_run, config):
         assert row["sr"] <= row["osr"], row
         assert 1.0 <= row["steps"] <= config.env.max_steps, row
     for split in splits:
-        episodes = tasks.make_split(split, config.eval.episodes, config.env)
+        episodes = env_splits.make_split(split, config.eval.episodes, config.env)
         d0 = np.linalg.norm(np.asarray(episodes.start_pose)[:, :3]
                             - np.asarray(episodes.goal), axis=-1)  # start–goal distance
         assert d0.min() > config.env.success_radius  # no episode starts inside the radius

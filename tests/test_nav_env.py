@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from s2d_jax.configs import EnvConfig, NoiseParams, apply_overrides
-from s2d_jax.envs import actions, make, tasks
+from s2d_jax.envs import actions, make, splits
 from s2d_jax.envs.nav_env import NavEnv, to_episode_frame
 from s2d_jax.envs.types import Scene
 
@@ -34,7 +34,7 @@ def episodes(env):
     # Episodes whose routes fit the default 100-step limit (a route valid for this env's
     # 6-step limit rarely exists, and make_split refuses invalid ones); the invariants below
     # only need real scenes, starts and instructions.
-    return tasks.make_split("val_unseen", B, dataclasses.replace(env.config, max_steps=100))
+    return splits.make_split("val_unseen", B, dataclasses.replace(env.config, max_steps=100))
 
 
 ZERO_NOISE = jax.tree.map(lambda x: jnp.full(B, x, jnp.float32), NoiseParams())

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 
 from s2d_jax.configs import apply_overrides, preset
-from s2d_jax.envs import tasks
+from s2d_jax.envs import splits
 from s2d_jax.rl.train import make_train
 
 
@@ -14,7 +14,7 @@ def test_evaluation_reads_the_configured_success_radius():
     not at the 20 m default."""
     cfg = apply_overrides(preset("smoke"), {"env.success_radius": 1.0})
     trainer = make_train(cfg)
-    episodes = tasks.make_split("val_unseen", cfg.eval.episodes, cfg.env)
+    episodes = splits.make_split("val_unseen", cfg.eval.episodes, cfg.env)
     per = jax.device_get(trainer.evaluate_baselines(episodes, jax.random.PRNGKey(0)))["expert"]
     ne, success = np.asarray(per["ne"]), np.asarray(per["success"])
     np.testing.assert_array_equal(success, (ne < 1.0).astype(np.float32))

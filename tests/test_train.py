@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from s2d_jax.configs import apply_overrides, preset
-from s2d_jax.envs import language, tasks
+from s2d_jax.envs import language, splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.rl import clip
 from s2d_jax.rl.checkpoint import Checkpointer
@@ -38,7 +38,7 @@ def clip_params():
 
 @pytest.fixture(scope="module")
 def val_unseen():
-    return tasks.make_split("val_unseen", N_EVAL, CFG.env)
+    return splits.make_split("val_unseen", N_EVAL, CFG.env)
 
 
 @pytest.fixture(scope="module")

@@ -80,6 +80,16 @@ def check_action_id(action: int, preset: str) -> int:
     return int(action)
 
 
+def motion(preset: str) -> dict:
+    """Static motion constants of a preset, read off its table: ``turn`` (yaw increment,
+    rad), ``vstep`` (vertical step, m), ``side`` (side step, m) and ``fwd``, the pure
+    forward moves as ((distance m, action id), ...) longest first."""
+    tab = action_table(preset)
+    fwd = [(float(tab[a, 0]), a) for a in range(len(tab)) if tab[a, 0] > 0 and tab[a, 1] == 0]
+    return dict(turn=float(abs(tab[2, 3])), vstep=float(tab[4, 2]), side=float(tab[6, 1]),
+                fwd=tuple(sorted(fwd, reverse=True)))
+
+
 def target_pose(pose: jnp.ndarray, action: jnp.ndarray, preset: str) -> jnp.ndarray:
     """Set-point pose ``[4]`` (x, y, z, yaw) after ``action`` from ``pose`` [4].
 
@@ -100,3 +110,9 @@ def target_pose(pose: jnp.ndarray, action: jnp.ndarray, preset: str) -> jnp.ndar
 def wrap_angle(a: jnp.ndarray) -> jnp.ndarray:
     """Wrap radians to (−π, π]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2.0 * jnp.pi)
+
+
+def cross2(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """z of the 2-D cross product a × b over the last axis [..., 2]: > 0 when b points to
+    the left of a (world z up)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]

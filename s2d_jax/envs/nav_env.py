@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State
 
 from s2d_jax.configs import EnvConfig, NoiseParams
-from s2d_jax.envs import actions, camera, perception, scene, tasks, uav
+from s2d_jax.envs import actions, camera, perception, scene, splits, uav
 from s2d_jax.envs.types import Episode, Observation
 
 MIN_ALTITUDE = 1.0  # m; a set-point below this is a collision with the ground
@@ -84,7 +84,7 @@ class NavEnv(Env):
         """Start ``episode`` (sampled from ``rng`` when None) under traced ``noise``."""
         key_episode, key_obs, key_next = jax.random.split(rng, 3)
         if episode is None:
-            episode = tasks.sample_episode(key_episode, self._cfg)
+            episode = splits.sample_split_episode(key_episode, "train", self._cfg)[0]
         noise = _as_noise(noise)
         pose = episode.start_pose.astype(jnp.float32)
         pipeline_state = (uav.mjx_reset(self._mjx_model, pose)

@@ -22,7 +22,7 @@ import optax
 from flax import struct
 
 from s2d_jax.configs import ClipConfig, EnvConfig
-from s2d_jax.envs import camera, language, tasks
+from s2d_jax.envs import camera, language, splits
 from s2d_jax.models.encoders import DTYPES
 
 
@@ -182,17 +182,7 @@ def _same_text(tokens, masks) -> jnp.ndarray:
 
 # ----------------------------------------------------------------------------- dataset
 
-SPLITS = ("train", "val_seen", "val_unseen", "test")
 _MAX_IMAGE_SIGMA = 0.03  # training views get Gaussian RGB noise σ ~ U[0, 0.03]
-
-
-def _scene_for(key, env_cfg: EnvConfig, split: str):
-    """A random scene among the fixed scene seeds of ``split`` (``tasks`` splits: the
-    training scenes for train/val_seen, the never-trained-on scenes for val_unseen/test)."""
-    task = env_cfg.task
-    n_scenes = task.num_train_scenes if split in ("train", "val_seen") else task.num_eval_scenes
-    seeds, _ = tasks.split_keys(split, n_scenes, env_cfg)
-    return tasks.scene_from_seed(seeds[jax.random.randint(key, (), 0, n_scenes)], env_cfg)
 
 
 def sample_view_pose(key, scene, env_cfg: EnvConfig) -> jnp.ndarray:
@@ -231,12 +221,14 @@ def visible_landmarks(scene, inst, min_pixels: int) -> jnp.ndarray:
 
 def _views(key, env_cfg: EnvConfig, batch: int, min_pixels: int, split: str):
     """(images [B, H, W, 3], tokens [B, N], masks [B, N], n_visible [B])."""
-    if split not in SPLITS:
-        raise ValueError(f"split: unknown split {split!r}; expected one of {SPLITS}")
+    splits.check_split(split)
 
     def one(k):
         k_scene, k_pose, k_render, k_sigma, k_text = jax.random.split(k, 5)
-        scene = _scene_for(k_scene, env_cfg, split)
+        # A random scene of the split (the episodes' splits: the training scenes for
+        # train/val_seen, the never-trained-on scenes for val_unseen/test).
+        scene = splits.scene_from_seed(splits.random_scene_seed(k_scene, split, env_cfg),
+                                       env_cfg)
         pose = sample_view_pose(k_pose, scene, env_cfg)
         sigma = jax.random.uniform(k_sigma) * _MAX_IMAGE_SIGMA
         rgb, _, inst = camera.render(scene, pose, env_cfg.camera, k_render, sigma)

@@ -7,9 +7,10 @@ An *agent* is a triple of pure functions over a batch of envs:
 
 Learned agents read ``state.obs`` only; the expert (used for behaviour cloning
 and as a baseline) reads the privileged pose in ``state.info``, as a
-simulator-side oracle may. ``unroll`` drives any agent for a fixed number of
-steps and returns time-major :class:`Transition` s ``[T, B, ...]``; steps
-taken after an episode ended are masked out (``mask``).
+simulator-side oracle may. The expert and the scripted baselines are defined once,
+in :mod:`s2d_jax.envs.expert`; the agents here only batch them. ``unroll`` drives
+any agent for a fixed number of steps and returns time-major :class:`Transition` s
+``[T, B, ...]``; steps taken after an episode ended are masked out (``mask``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from s2d_jax.envs import actions, tasks
+from s2d_jax.envs import actions, expert
 from s2d_jax.envs.types import Episode, Observation
 
 
@@ -142,8 +143,7 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
 
     def init(state):
         pc = init_carry(run_params, state.obs)
-        ec = (jax.vmap(tasks.expert_init)(state.info["episode"])
-              if expert_preset is not None else None)
+        ec = _expert_init(state) if expert_preset is not None else None
         return pc, ec
 
     def act(carry, state, key):
@@ -172,27 +172,29 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
     return Agent(init, act)
 
 
+def _expert_init(state) -> expert.ExpertCarry:
+    """Batched :func:`expert.expert_init` of a batched env state."""
+    return jax.vmap(expert.expert_init)(state.info["episode"])
+
+
 def _expert_actions(ec, state, preset: str):
-    ec, action = jax.vmap(tasks.expert_step, in_axes=(0, 0, 0, None))(
+    """Batched :func:`expert.expert_step` from the true poses: (carry, action [B] int32)."""
+    return jax.vmap(expert.expert_step, in_axes=(0, 0, 0, None))(
         ec, state.info["pose"], state.info["episode"], preset)
-    return ec, action.astype(jnp.int32)
 
 
 def expert_agent(preset: str) -> Agent:
     """The route-following expert (privileged pose), as a baseline and BC teacher."""
     n = actions.num_actions(preset)
 
-    def init(state):
-        return jax.vmap(tasks.expert_init)(state.info["episode"])
-
     def act(carry, state, key):
         carry, action = _expert_actions(carry, state, preset)
         return carry, Act(action, jax.nn.one_hot(action, n) * 10.0, action)
 
-    return Agent(init, act)
+    return Agent(_expert_init, act)
 
 
-BASELINE_NAMES = ("random", "stop", "forward", "expert")
+BASELINE_NAMES = expert.SCRIPTED_BASELINES + ("expert",)
 
 
 def baseline_agent(kinds: jnp.ndarray, preset: str) -> Agent:
@@ -201,18 +203,15 @@ def baseline_agent(kinds: jnp.ndarray, preset: str) -> Agent:
     ``forward`` (always the preset's shortest forward move) and the route ``expert``.
     Mixing them in one batch evaluates all four with one compiled rollout."""
     n = actions.num_actions(preset)
-    scripted = [tasks.baseline_action_fn(name, preset) for name in BASELINE_NAMES[:3]]
-
-    def init(state):
-        return jax.vmap(tasks.expert_init)(state.info["episode"])
+    scripted = [expert.baseline_action_fn(name, preset) for name in expert.SCRIPTED_BASELINES]
 
     def act(carry, state, key):
         b = state.done.shape[0]
-        carry, expert = _expert_actions(carry, state, preset)
+        carry, expert_action = _expert_actions(carry, state, preset)
         keys = jax.random.split(key, b)
         choices = jnp.stack([jax.vmap(fn)(keys, state.info["step"]).astype(jnp.int32)
-                             for fn in scripted] + [expert])
+                             for fn in scripted] + [expert_action])
         action = jnp.take_along_axis(choices, kinds[None, :], axis=0)[0]
         return carry, Act(action, jnp.zeros((b, n)), action)
 
-    return Agent(init, act)
+    return Agent(_expert_init, act)

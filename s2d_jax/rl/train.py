@@ -31,7 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from s2d_jax.configs import NoiseParams, TrainConfig
 from s2d_jax.envs import metrics as env_metrics
-from s2d_jax.envs import tasks
+from s2d_jax.envs import splits
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import bc, clip, grpo, rewards, rollout
@@ -134,7 +134,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
     def sample_train(key, n):
         """n training episodes [n] and their route validity [n] bool (invalid: masked out)."""
-        return tasks.sample_split_episodes(key, "train", n, env_cfg)
+        return splits.sample_split_episodes(key, "train", n, env_cfg)
 
     # ------------------------------------------------------------------ init
     def init_params(key):

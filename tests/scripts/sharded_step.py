@@ -82,9 +82,9 @@ def grpo_comparison(cfg, single, sharded, params):
 
 def sharded_episodes(trainer, cfg, key):
     """Start positions of a reset batch as the sharded trainer lays it out."""
-    from s2d_jax.envs import tasks
+    from s2d_jax.envs import splits
 
-    eps = tasks.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)[0]
+    eps = splits.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)[0]
     return trainer.reset_batch(key, eps).info["pose"]
 
 

@@ -1,5 +1,4 @@
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -7,9 +6,8 @@ import numpy as np
 import pytest
 
 from s2d_jax.configs import AERIALVLN_ENV, OPENFLY_ENV, TaskConfig
-from s2d_jax.envs import language, metrics, semantics, tasks
+from s2d_jax.envs import actions, language, routes, semantics, splits
 from s2d_jax.envs import scene as scene_lib
-from s2d_jax.envs.types import Episode, Scene
 
 B = 16  # one compiled batch size per preset
 
@@ -18,30 +16,17 @@ def _np(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def _rollout(eps, cfg):
-    def one(ep):
-        carry, fn = tasks.expert_policy(ep, cfg.preset)
-        roll = tasks.simulate(ep, fn, cfg.preset, cfg.max_steps, None, carry,
-                              cfg.collision_margin)
-        ref = (ep.reference, ep.reference_len) if cfg.protocol == "aerialvln" else (None, None)
-        m = metrics.episode_metrics(roll["positions"], roll["num_steps"], ep.goal, *ref,
-                                    protocol=cfg.protocol)
-        return m, roll["num_steps"], roll["collisions"]
-
-    return _np(jax.jit(jax.vmap(one))(eps))
-
-
 @pytest.fixture(scope="module")
 def openfly():
-    eps, ok = tasks.make_split("val_unseen", B, OPENFLY_ENV, with_valid=True)
-    return OPENFLY_ENV, _np(eps), np.asarray(ok), _rollout(eps, OPENFLY_ENV)
+    eps, ok = splits.make_split("val_unseen", B, OPENFLY_ENV, with_valid=True)
+    return OPENFLY_ENV, _np(eps), np.asarray(ok)
 
 
 @pytest.fixture(scope="module")
 def aerial():
     cfg = AERIALVLN_ENV
-    eps, ok = tasks.make_split("test", 8, cfg, with_valid=True)
-    return cfg, _np(eps), np.asarray(ok), _rollout(eps, cfg)
+    eps, ok = splits.make_split("test", 8, cfg, with_valid=True)
+    return cfg, _np(eps), np.asarray(ok)
 
 
 def _one(eps, b):
@@ -50,7 +35,7 @@ def _one(eps, b):
 
 @pytest.mark.parametrize("which", ["openfly", "aerial"])
 def test_shapes_and_basic_invariants(which, request):
-    cfg, eps, ok, _ = request.getfixturevalue(which)
+    cfg, eps, ok = request.getfixturevalue(which)
     t, n = cfg.task, eps.start_pose.shape[0]
     assert ok.all()
     assert eps.reference.shape == (n, t.max_ref_len, 3) and eps.tokens.shape == (n, t.max_tokens)
@@ -62,7 +47,7 @@ def test_shapes_and_basic_invariants(which, request):
     assert np.all(np.linalg.norm(eps.goal[:, :2] - eps.start_pose[:, :2], axis=-1)
                   > t.min_start_goal)
     # Yaw a multiple of the turn increment (30° / 15°).
-    inc = tasks.motion(cfg.preset)["turn"]
+    inc = actions.motion(cfg.preset)["turn"]
     k = eps.start_pose[:, 3] / inc
     np.testing.assert_allclose(k, np.round(k), atol=1e-4)
     # Reference: row 0 the start, last valid row the goal, within R rows.
@@ -74,7 +59,7 @@ def test_shapes_and_basic_invariants(which, request):
 
 @pytest.mark.parametrize("which", ["openfly", "aerial"])
 def test_route_never_enters_a_box(which, request):
-    cfg, eps, _, _ = request.getfixturevalue(which)
+    cfg, eps, _ = request.getfixturevalue(which)
     rows = jax.vmap(scene_lib.segment_blocked, in_axes=(None, 0, 0, None))
     hit = jax.jit(jax.vmap(rows, in_axes=(0, 0, 0, None)))(
         eps.scene, eps.reference[:, :-1], eps.reference[:, 1:], cfg.collision_margin)
@@ -91,12 +76,12 @@ def _phrase(scene, s):
 
 @pytest.mark.parametrize("which", ["openfly", "aerial"])
 def test_instruction_mentions_and_relations(which, request):
-    cfg, eps, _, _ = request.getfixturevalue(which)
+    cfg, eps, _ = request.getfixturevalue(which)
     pitch = cfg.scene.pitch
     for b in range(eps.start_pose.shape[0]):
         ep = _one(eps, b)
         sc = ep.scene
-        text = tasks.instruction_text(ep.tokens, ep.token_mask)
+        text = routes.instruction_text(ep.tokens, ep.token_mask)
         lm = sc.valid & (sc.category >= 1)
         mentioned = np.flatnonzero(ep.mention_mask)
         assert np.all(lm[mentioned]) and ep.mention_mask[ep.target]
@@ -133,97 +118,48 @@ def test_instruction_mentions_and_relations(which, request):
 
 
 def test_determinism_and_splits(openfly):
-    cfg, eps, _, _ = openfly
-    again = _np(tasks.make_split("val_unseen", B, cfg))
+    cfg, eps, _ = openfly
+    again = _np(splits.make_split("val_unseen", B, cfg))
     for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(eps), strict=True):
         np.testing.assert_array_equal(a, b)
-    seeds = {s: set(np.asarray(tasks.split_keys(s, B, cfg)[0]).tolist()) for s in tasks.SPLITS}
+    seeds = {s: set(np.asarray(splits.split_keys(s, B, cfg)[0]).tolist()) for s in splits.SPLITS}
     assert seeds["train"] == seeds["val_seen"]
     for a, b in (("train", "val_unseen"), ("train", "test"), ("val_unseen", "test")):
         assert not seeds[a] & seeds[b]
-    train, seen = _np(tasks.make_split("train", B, cfg)), _np(tasks.make_split("val_seen", B, cfg))
+    train = _np(splits.make_split("train", B, cfg))
+    seen = _np(splits.make_split("val_seen", B, cfg))
     np.testing.assert_array_equal(train.scene.center, seen.scene.center)  # same scenes
     assert not np.allclose(train.start_pose, seen.start_pose)  # new episodes
     with pytest.raises(ValueError, match="'val_hidden'"):
-        tasks.make_split("val_hidden", 2, cfg)
+        splits.make_split("val_hidden", 2, cfg)
+
+
+def test_one_scene_map_per_split(openfly):
+    """split_keys, the random draws (fresh episodes, the env's reset, CLIP's views) and the
+    seed map agree: every seed a split draws is one of its split_scene_seed(split, i)."""
+    cfg = openfly[0]
+    for split in splits.SPLITS:
+        n = splits.num_split_scenes(split, cfg)
+        own = np.asarray(splits.split_scene_seed(split, np.arange(n), cfg))
+        assert len(set(own.tolist())) == n
+        np.testing.assert_array_equal(splits.split_keys(split, n + 3, cfg)[0],
+                                      np.concatenate([own, own[:3]]))
+        drawn = splits.random_scene_seed(jax.random.PRNGKey(2), split, cfg, (256,))
+        assert set(np.asarray(drawn).tolist()) <= set(own.tolist())
+    with pytest.raises(ValueError, match="'dev'"):
+        splits.random_scene_seed(jax.random.PRNGKey(0), "dev", cfg)
 
 
 def test_sample_episode_key_determinism(openfly):
-    cfg, eps, _, _ = openfly
+    cfg, eps, _ = openfly
     keys = jax.random.split(jax.random.PRNGKey(9), B)
     keys = keys.at[1].set(keys[0])  # episodes 0 and 1: same key, same scene
     scenes = jax.tree.map(lambda x: jnp.asarray(x).at[1].set(x[0]), eps.scene)
-    out, ok = _np(tasks.sample_episodes(keys, scenes, cfg))
+    out, ok = _np(routes.sample_episodes(keys, scenes, cfg))
     assert ok.all()
     np.testing.assert_array_equal(out.tokens[0], out.tokens[1])
     np.testing.assert_array_equal(out.reference[0], out.reference[1])
     assert not np.array_equal(out.reference[0], eps.reference[0])  # other key, other route
-
-
-@pytest.mark.parametrize("which", ["openfly", "aerial"])
-def test_expert_succeeds_without_collisions(which, request):
-    cfg, eps, _, (m, steps, hits) = request.getfixturevalue(which)
-    assert m["success"].mean() >= 0.98
-    assert np.all(hits == 0) and np.all(steps <= cfg.max_steps)
-    assert np.all(m["ne"][m["success"] > 0] < 10.0)
-    if cfg.protocol == "aerialvln":
-        assert m["ndtw"].mean() > 0.8
-
-
-# ----------------------------------------------------------------------------- hand-made
-
-
-def _toy_episode(start, rows, box_center=(100.0, 0.0, 5.0), r_max=8):
-    scene = Scene(center=jnp.asarray([box_center, [0.0, 0.0, -1e4]], jnp.float32),
-                  half=jnp.asarray([[1.0, 5.0, 5.0], [0.0, 0.0, 0.0]], jnp.float32),
-                  category=jnp.zeros(2, jnp.int32), color=jnp.zeros(2, jnp.int32),
-                  valid=jnp.asarray([True, False]))
-    ref = np.zeros((r_max, 3), np.float32)
-    ref[: len(rows)] = rows
-    ref[len(rows):] = rows[-1]
-    return Episode(scene=scene, start_pose=jnp.asarray(start, jnp.float32),
-                   goal=jnp.asarray(rows[-1], jnp.float32), subgoals=jnp.zeros((1, 3)),
-                   subgoal_valid=jnp.zeros(1, bool), reference=jnp.asarray(ref),
-                   reference_len=jnp.asarray(len(rows), jnp.int32),
-                   tokens=jnp.zeros(4, jnp.int32), token_mask=jnp.zeros(4, bool),
-                   mention_mask=jnp.zeros(2, bool), target=jnp.asarray(0, jnp.int32))
-
-
-@pytest.mark.parametrize("preset, expected", [
-    # climb 4 -> 10 m (3 m steps: 7, 10), turn right 3 x 30°, forward 9 + 9 + 3 (the last
-    # passes x = 20 by 1 m < 1.5 m), stop.
-    ("openfly", [4, 4, 3, 3, 3, 9, 9, 1, 0]),
-    # climb 2 m x 3, turn right 6 x 15°, forward 5 m x 4, stop.
-    ("aerialvln", [4, 4, 4] + [3] * 6 + [1] * 4 + [0]),
-])
-def test_expert_hand_made_route(preset, expected):
-    ep = _toy_episode([0.0, 0.0, 4.0, math.pi / 2],
-                      [[0, 0, 4], [0, 0, 10], [10, 0, 10], [20, 0, 10]])
-    carry, fn = tasks.expert_policy(ep, preset)
-    out = tasks.simulate(ep, fn, preset, 16, None, carry)
-    n = len(expected)
-    assert np.asarray(out["actions"][:n]).tolist() == expected
-    assert int(out["num_steps"]) == n and int(out["collisions"]) == 0
-    final = np.asarray(out["positions"][n])
-    np.testing.assert_allclose(final, [21.0 if preset == "openfly" else 20.0, 0, 10], atol=1e-3)
-
-
-def test_simulate_blocks_moves_into_boxes():
-    # Box x in [5, 7] inflated by 1 m -> [4, 8]: forward 3 m reaches x = 3, then 3 -> 6 is
-    # blocked twice (pose stays); 3 steps, 2 collisions.
-    ep = _toy_episode([0.0, 0.0, 5.0, 0.0], [[0, 0, 5], [30, 0, 5]], box_center=(6.0, 0.0, 5.0))
-    policy = tasks.action_policy(tasks.baseline_action_fn("forward", "openfly"))
-    out = tasks.simulate(ep, policy, "openfly", 3, jax.random.PRNGKey(0), (), 1.0)
-    np.testing.assert_allclose(np.asarray(out["positions"])[:, 0], [0, 3, 3, 3])
-    assert int(out["collisions"]) == 2 and int(out["num_steps"]) == 3
-    stop = tasks.action_policy(tasks.baseline_action_fn("stop", "openfly"))
-    out = tasks.simulate(ep, stop, "openfly", 3, jax.random.PRNGKey(0), (), 1.0)
-    assert int(out["num_steps"]) == 1 and np.allclose(np.asarray(out["positions"])[:, 0], 0)
-    rnd = tasks.baseline_action_fn("random", "aerialvln")
-    acts = jax.vmap(lambda k: rnd(k, 0))(jax.random.split(jax.random.PRNGKey(1), 64))
-    assert np.all((np.asarray(acts) >= 0) & (np.asarray(acts) < 8))
-    with pytest.raises(ValueError, match="'greedy'"):
-        tasks.baseline_action_fn("greedy", "openfly")
 
 
 def test_bad_task_config():
@@ -251,8 +187,8 @@ def _check_route_rules(cfg, eps):
 @pytest.mark.parametrize("cfg, n", [(OPENFLY_ENV, B), (AERIALVLN_ENV, 8)],
                          ids=["openfly", "aerialvln"])
 def test_every_split_of_both_benchmarks_has_valid_routes(cfg, n):
-    for split in tasks.SPLITS:
-        eps, ok = tasks.make_split(split, n, cfg, with_valid=True)
+    for split in splits.SPLITS:
+        eps, ok = splits.make_split(split, n, cfg, with_valid=True)
         assert np.asarray(ok).all(), split
         _check_route_rules(cfg, _np(eps))
 
@@ -264,13 +200,13 @@ def test_invalid_routes_are_resampled_or_refused():
     make_split refuses the split, naming it."""
     cfg = dataclasses.replace(OPENFLY_ENV, task=dataclasses.replace(OPENFLY_ENV.task,
                                                                     min_start_goal=140.0))
-    seeds, keys = tasks.split_keys("val_unseen", B, cfg)
+    seeds, keys = splits.split_keys("val_unseen", B, cfg)
     uniq, inv = np.unique(np.asarray(seeds), return_inverse=True)
-    scenes = [tasks.scene_from_seed(int(sd), cfg) for sd in uniq]
+    scenes = [splits.scene_from_seed(int(sd), cfg) for sd in uniq]
     scenes = jax.tree.map(lambda *xs: np.stack(xs)[inv], *scenes)
-    eps, ok = _np(tasks.sample_episodes(keys, scenes, cfg))
+    eps, ok = _np(routes.sample_episodes(keys, scenes, cfg))
     assert 0 < ok.sum() < B, ok  # resampling found most; some scenes have none this long
     _check_route_rules(cfg, jax.tree.map(lambda x: x[ok], eps))
     bad = np.flatnonzero(~ok)
     with pytest.raises(ValueError, match=rf"split 'val_unseen': episode\(s\) \[{bad[0]}"):
-        tasks.make_split("val_unseen", B, cfg)
+        splits.make_split("val_unseen", B, cfg)

@@ -1,4 +1,4 @@
-"""Routes, goals, instructions, splits and the route-following expert (DESIGN.md §3).
+"""Routes, goals and instructions on the street graph (DESIGN.md §3).
 
 Routes live on the street graph: intersections (i·pitch, j·pitch) are nodes,
 street segments edges; streets are free at every altitude, so a route that
@@ -21,34 +21,25 @@ from the route geometry. Under jit, C candidate routes are drawn and the first
 valid one (found, fits R reference rows and N tokens, start farther than
 min_start_goal from the goal, expert cost within the step limit) is kept.
 
-Splits: 'train' and 'val_seen' share the training scenes (different episode
-streams); 'val_unseen' and 'test' use disjoint scene-seed ranges never used in
-training.
-
-The expert follows the reference polyline leg by leg with the preset's
-actions (pure JAX, vmappable, for behaviour cloning); baselines and a kinematic
-simulator (:func:`simulate`, :func:`report`) serve tests and reports.
+Which scene an episode is drawn on is the split's business (:mod:`s2d_jax.envs.splits`);
+the sampler here takes the scene as an argument.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.configs import SPLITS, EnvConfig
-from s2d_jax.envs import actions, language, metrics
+from s2d_jax.configs import EnvConfig
+from s2d_jax.envs import actions, language
 from s2d_jax.envs import scene as scene_lib
 from s2d_jax.envs.types import Episode, Scene
 
 NUM_CANDIDATES = 8
 MAX_ROUNDS = 16  # rounds of NUM_CANDIDATES candidates before an episode is flagged invalid
-_SCENE_BASE = {"train": 0, "val_seen": 0, "val_unseen": 1_000_000, "test": 2_000_000}
-_STREAM = {"train": 0, "val_seen": 1, "val_unseen": 2, "test": 3}
-_SCENE_ROOT, _EPISODE_ROOT = 7_001, 7_002
 # Per preset: blocks per hop between sub-goals, blocks of the final hop (0 = the goal
 # landmark sits at the last sub-goal's intersection, weighted w_stay against moving on),
 # decay of P(#sub-goals), start offset behind the first sub-goal (fractions of a block;
@@ -63,18 +54,6 @@ ROUTE_SHAPE = {
 _DIRS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], np.int32)
 TURN, PASS, ARRIVE = 0, 1, 2  # language.MOVE_KINDS
 G_ABOVE, G_CLIMB, G_LOWER, G_BESIDE = 0, 1, 2, 3  # language.GOAL_KINDS
-
-
-def motion(preset: str) -> dict:
-    """Static motion constants of a preset: turn increment, vertical step, forward steps."""
-    tab = actions.action_table(preset)
-    fwd = [(float(tab[a, 0]), a) for a in range(len(tab)) if tab[a, 0] > 0 and tab[a, 1] == 0]
-    return dict(turn=float(abs(tab[2, 3])), vstep=float(tab[4, 2]), side=float(tab[6, 1]),
-                fwd=tuple(sorted(fwd, reverse=True)))
-
-
-def _cross(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
 def _gumbel_pick(u, mask, log_w=0.0):
@@ -151,7 +130,7 @@ def _densify(verts, vvalid, spacing: float, num_rows: int):
 
 def _expert_cost(live, seg, yaw0, preset: str):
     """Upper estimate of the expert's actions along the route's segments [V−1, 3]."""
-    mo = motion(preset)
+    mo = actions.motion(preset)
     lh = jnp.linalg.norm(seg[:, :2], axis=-1)
     horiz = live & (lh > 1e-3)
     heading = jnp.arctan2(seg[:, 1], seg[:, 0])
@@ -178,7 +157,7 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
 
     (One uniform block per episode instead of many PRNG calls keeps compiles short.)
     """
-    t, sc, mo = cfg.task, cfg.scene, motion(cfg.preset)
+    t, sc, mo = cfg.task, cfg.scene, actions.motion(cfg.preset)
     g_max, pitch, shape = t.max_subgoals, sc.pitch, ROUTE_SHAPE[cfg.preset]
     n_var = 2 * g_max + 3
     variants = jnp.floor(u[_NU:_NU + n_var] * 65536).astype(jnp.int32)
@@ -224,8 +203,9 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
     sub_valid = m_idx[:g_max] < n_sub
     u_m, v_m = u_in[:g_max], hop_dir
     move = jnp.where(hop_len == 0, ARRIVE, jnp.where(jnp.all(u_m == v_m, -1), PASS, TURN))
-    side = _cross(u_m.astype(jnp.float32), scene.center[lms[:g_max], :2] - node_xy[:g_max])
-    left = jnp.where(move == TURN, _cross(u_m, v_m) > 0, side > 0)
+    side = actions.cross2(u_m.astype(jnp.float32),
+                          scene.center[lms[:g_max], :2] - node_xy[:g_max])
+    left = jnp.where(move == TURN, actions.cross2(u_m, v_m) > 0, side > 0)
     move_dir = jnp.where(left, language.LEFT, language.RIGHT)
     move_lm = jax.vmap(language.describe)(scene.category[lms[:g_max]], scene.color[lms[:g_max]])
     open_kind = jnp.where(zc - z0 > mo["vstep"], 1, jnp.where(z0 - zc > mo["vstep"], 2, 0))
@@ -257,20 +237,6 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
     return episode, valid
 
 
-def scene_from_seed(seed, env_cfg: EnvConfig) -> Scene:
-    """The scene of integer ``seed`` (traced or not)."""
-    key = jax.random.fold_in(jax.random.PRNGKey(_SCENE_ROOT), seed)
-    return scene_lib.generate_scene(key, env_cfg.scene)
-
-
-def _split_scenes(split: str, env_cfg: EnvConfig) -> tuple[int, int]:
-    if split not in SPLITS:
-        raise ValueError(f"split: unknown split {split!r}; expected one of {SPLITS}")
-    t = env_cfg.task
-    n = t.num_train_scenes if split in ("train", "val_seen") else t.num_eval_scenes
-    return _SCENE_BASE[split], n
-
-
 def _draw(key, scene: Scene, env_cfg: EnvConfig):
     """One round: NUM_CANDIDATES candidates from ``key``; the first valid one and whether
     any was valid."""
@@ -281,20 +247,17 @@ def _draw(key, scene: Scene, env_cfg: EnvConfig):
     return jax.tree.map(lambda x: x[pick], eps), jnp.any(ok)
 
 
-def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene | None = None):
-    """:func:`sample_episode` plus whether its route is valid (bool []).
+def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene):
+    """One episode on ``scene`` (pure, jittable, vmappable over keys and scenes) and whether
+    its route is valid (bool []).
 
     Round r draws NUM_CANDIDATES candidates from ``fold_in(key, r)`` (round 0 from ``key``
     itself) and keeps the first valid one; rounds repeat, up to MAX_ROUNDS, while none is.
     A route still invalid after that is returned flagged ``False``: the trainer masks such
-    an episode out of every loss and :func:`make_split` refuses it, so no flagged episode is
-    ever trained on or evaluated. (Measured on the default presets: no round-0 draw of
+    an episode out of every loss and ``splits.make_split`` refuses it, so no flagged episode
+    is ever trained on or evaluated. (Measured on the default presets: no round-0 draw of
     1,024 episodes of each openfly split and 512 of each aerialvln split was invalid.)
     """
-    if scene is None:  # a training scene: never a val_unseen / test one
-        key, key_scene = jax.random.split(key)
-        scene = scene_from_seed(jax.random.randint(key_scene, (), 0, env_cfg.task.num_train_scenes),
-                                env_cfg)
     # The loop body holds the only trace of the candidate sampler (one copy in the program).
     shapes = jax.eval_shape(lambda k, s: _draw(k, s, env_cfg), key, scene)
     empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
@@ -310,8 +273,8 @@ def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene | None = None
     return ep, ok
 
 
-def sample_episode(key: jax.Array, env_cfg: EnvConfig, scene: Scene | None = None) -> Episode:
-    """One episode (pure, jittable, vmappable over keys); a training scene when None."""
+def sample_episode(key: jax.Array, env_cfg: EnvConfig, scene: Scene) -> Episode:
+    """One episode on ``scene`` (:func:`sample_episode_and_valid` without the flag)."""
     return sample_episode_and_valid(key, env_cfg, scene)[0]
 
 
@@ -320,54 +283,9 @@ def _batched(env_cfg: EnvConfig):
     return jax.jit(jax.vmap(lambda scene, key: sample_episode_and_valid(key, env_cfg, scene)))
 
 
-@functools.lru_cache(maxsize=None)
-def _scene_fn(env_cfg: EnvConfig):
-    return jax.jit(lambda seed: scene_from_seed(seed, env_cfg))
-
-
 def sample_episodes(keys, scenes: Scene, env_cfg: EnvConfig):
     """Batched :func:`sample_episode_and_valid` over keys [B] and scenes [B] (cached jit)."""
     return _batched(env_cfg)(scenes, keys)
-
-
-def split_keys(split: str, num_episodes: int, env_cfg: EnvConfig):
-    """Fixed scene seeds [B] and episode keys [B] of a split's first ``num_episodes``."""
-    base, n_scenes = _split_scenes(split, env_cfg)
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    idx = np.arange(num_episodes)
-    root = jax.random.fold_in(jax.random.PRNGKey(_EPISODE_ROOT), _STREAM[split])
-    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(idx))
-    return jnp.asarray(base + idx % n_scenes, jnp.int32), keys
-
-
-def make_split(split: str, num_episodes: int, env_cfg: EnvConfig, with_valid: bool = False):
-    """The split's fixed episodes, batched (leading axis B = num_episodes); with
-    ``with_valid`` also [B] bool (all True: an episode without a valid route after
-    MAX_ROUNDS rounds of candidates stops with one error naming the split and episode)."""
-    seeds, keys = split_keys(split, num_episodes, env_cfg)
-    # Each distinct scene is generated once (unbatched), then gathered per episode.
-    uniq, inv = np.unique(np.asarray(seeds), return_inverse=True)
-    scenes = [_scene_fn(env_cfg)(jnp.asarray(sd, jnp.int32)) for sd in uniq]
-    scenes = jax.tree.map(lambda *xs: jnp.stack(xs)[jnp.asarray(inv)], *scenes)
-    eps, ok = sample_episodes(keys, scenes, env_cfg)
-    bad = np.flatnonzero(~np.asarray(ok))
-    if bad.size:
-        raise ValueError(f"split {split!r}: episode(s) {bad[:8].tolist()} (scene seeds "
-                         f"{np.asarray(seeds)[bad[:8]].tolist()}) have no valid route after "
-                         f"{MAX_ROUNDS} x {NUM_CANDIDATES} candidates; the task config "
-                         "(TaskConfig, max_steps) leaves these scenes no route")
-    return (eps, ok) if with_valid else eps
-
-
-def sample_split_episodes(key, split: str, num_episodes: int, env_cfg: EnvConfig):
-    """Random episodes [B] on the split's scenes and their validity [B] bool (jittable;
-    fresh routes from ``key``; see :func:`sample_episode_and_valid`)."""
-    base, n_scenes = _split_scenes(split, env_cfg)
-    k_scene, k_ep = jax.random.split(key)
-    seeds = base + jax.random.randint(k_scene, (num_episodes,), 0, n_scenes)
-    fn = lambda s, k: sample_episode_and_valid(k, env_cfg, scene_from_seed(s, env_cfg))
-    return jax.vmap(fn)(seeds, jax.random.split(k_ep, num_episodes))
 
 
 def instruction_text(episode_tokens, mask=None) -> str:
@@ -376,186 +294,7 @@ def instruction_text(episode_tokens, mask=None) -> str:
                                                 None if mask is None else np.asarray(mask))
 
 
-# ----------------------------------------------------------------------------- expert
-
-
-class ExpertCarry(NamedTuple):
-    """idx: reference row of the corner being flown to; prev: the corner left behind."""
-
-    idx: jnp.ndarray
-    prev: jnp.ndarray
-
-
-def _corners(ref, ref_len):
-    """[R] bool: rows where the polyline changes direction, plus the last valid row."""
-    r = jnp.arange(ref.shape[0])
-    d_in = ref - jnp.roll(ref, 1, 0)
-    d_out = jnp.roll(ref, -1, 0) - ref
-    unit = lambda d: d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-6)
-    bend = jnp.sum(unit(d_in) * unit(d_out), -1) < 0.999
-    return ((r >= 1) & (r < ref_len - 1) & bend) | (r == ref_len - 1)
-
-
-def _next_corner(corner, idx, ref_len):
-    later = corner & (jnp.arange(corner.shape[0]) > idx)
-    return jnp.where(jnp.any(later), jnp.argmax(later), ref_len - 1).astype(jnp.int32)
-
-
-def expert_init(episode: Episode) -> ExpertCarry:
-    """Carry at the start pose: heading for the first corner of the reference."""
-    corner = _corners(episode.reference, episode.reference_len)
-    return ExpertCarry(_next_corner(corner, 0, episode.reference_len), jnp.zeros((), jnp.int32))
-
-
-def _leg(pose, ref, idx, prev, mo):
-    """Along-leg remaining distance, leg heading, vertical error and arrival of leg prev→idx."""
-    tgt, src = ref[idx], ref[prev]
-    leg = tgt[:2] - src[:2]
-    lh = jnp.linalg.norm(leg)
-    unit = leg / jnp.maximum(lh, 1e-6)
-    along = jnp.sum((tgt[:2] - pose[:2]) * unit)
-    offset = _cross(unit, pose[:2] - tgt[:2])  # > 0: left of the leg line
-    dz = tgt[2] - pose[2]
-    flat = lh < 1e-3  # vertical leg
-    arrived = (jnp.abs(dz) <= 0.5 * mo["vstep"] + 1e-3) & (
-        flat | (along <= 0.5 * mo["fwd"][-1][0] + 1e-3))
-    return along, jnp.arctan2(unit[1], unit[0]), dz, flat, arrived, offset
-
-
-def expert_step(carry: ExpertCarry, pose: jnp.ndarray, episode: Episode,
-                preset: str) -> tuple[ExpertCarry, jnp.ndarray]:
-    """Next expert action from the TRUE pose [4] (x, y, z, yaw).
-
-    Legs of the reference (between direction changes) are flown one at a time:
-    match the target altitude (up/down) first, then turn toward the leg heading
-    when the yaw error exceeds half a turn increment, side-step back onto the leg
-    line if off it by more than half a side step + 0.5 m, else fly the largest
-    forward step that does not pass the corner by more than half the smallest
-    step; STOP once the final row is reached (≤ half a step along the leg and
-    ≤ half a vertical step in z).
-    """
-    mo = motion(preset)
-    ref, n = episode.reference, episode.reference_len
-    corner = _corners(ref, n)
-
-    def cond(c):
-        return (c.idx < n - 1) & _leg(pose, ref, c.idx, c.prev, mo)[4]
-
-    carry = jax.lax.while_loop(cond, lambda c: ExpertCarry(_next_corner(corner, c.idx, n), c.idx),
-                               carry)
-    along, heading, dz, flat, arrived, offset = _leg(pose, ref, carry.idx, carry.prev, mo)
-    err = actions.wrap_angle(heading - pose[3])
-    fwd = jnp.asarray(mo["fwd"][-1][1], jnp.int32)
-    for dist, a in reversed(mo["fwd"][:-1]):
-        fwd = jnp.where(dist <= along + 0.5 * mo["fwd"][-1][0] + 1e-3, a, fwd)
-    # Side-steps only re-centre a pose that drifted off the leg line (non-kinematic
-    # dynamics); kinematic corners leave at most half a forward step, below this bound.
-    drift = jnp.abs(offset) > 0.5 * mo["side"] + 0.5
-    act = jnp.where(drift, jnp.where(offset > 0, 7, 6), fwd)
-    act = jnp.where(jnp.abs(err) > 0.5 * mo["turn"] + 1e-3, jnp.where(err > 0, 2, 3), act)
-    act = jnp.where(jnp.abs(dz) > 0.5 * mo["vstep"] + 1e-3, jnp.where(dz > 0, 4, 5), act)
-    act = jnp.where((carry.idx >= n - 1) & arrived, actions.STOP, act)
-    return carry, act.astype(jnp.int32)
-
-
-# ----------------------------------------------------------------------------- baselines
-
-
-def baseline_action_fn(name: str, preset: str):
-    """``(key, t) -> action`` of a baseline: 'random' (uniform over all actions),
-    'stop' (stops at the start) or 'forward' (the smallest forward step, never stops)."""
-    n = actions.num_actions(preset)
-    fns = {"random": lambda key, t: jax.random.randint(key, (), 0, n),
-           "stop": lambda key, t: jnp.asarray(actions.STOP, jnp.int32),
-           "forward": lambda key, t: jnp.asarray(motion(preset)["fwd"][-1][1], jnp.int32)}
-    if name not in fns:
-        raise ValueError(f"baseline: unknown baseline {name!r}; expected one of {tuple(fns)}")
-    return fns[name]
-
-
-def action_policy(action_fn):
-    """Wrap ``(key, t) -> action`` as a :func:`simulate` policy (empty carry)."""
-    return lambda carry, pose, key, t: (carry, action_fn(key, t))
-
-
-def expert_policy(episode: Episode, preset: str):
-    """``(init_carry, policy_fn)`` of the expert for :func:`simulate`."""
-    return expert_init(episode), lambda c, pose, key, t: expert_step(c, pose, episode, preset)
-
-
-def simulate(episode: Episode, policy_fn, preset: str, max_steps: int, key=None,
-             init_carry=(), margin: float = 1.0) -> dict:
-    """Kinematic roll-out: ``policy_fn(carry, pose [4], key, t) -> (carry, action)``.
-
-    A move whose segment enters a box inflated by ``margin`` (or ends below
-    ``margin`` above the ground) is blocked: the pose stays and a collision is
-    counted. STOP ends the episode (it counts as an action). Returns positions
-    [max_steps+1, 3] (row i after action i, the final one repeated), num_steps [],
-    collisions [], actions [max_steps].
-    """
-    key = jax.random.PRNGKey(0) if key is None else key
-
-    def body(state, t):
-        pose, carry, done, n, hits = state
-        carry2, a = policy_fn(carry, pose, jax.random.fold_in(key, t), t)
-        a = jnp.where(done, actions.STOP, a).astype(jnp.int32)
-        new = actions.target_pose(pose, a, preset)
-        blocked = (scene_lib.segment_blocked(episode.scene, pose[:3], new[:3], margin)
-                   | (new[2] < margin)) & ~done
-        pose2 = jnp.where(blocked | done, pose, new)
-        live = ~done
-        carry = jax.tree.map(lambda x, y: jnp.where(live, x, y), carry2, carry)
-        state = (pose2, carry, done | (a == actions.STOP), n + live, hits + blocked)
-        return state, (pose2[:3], a)
-
-    pose0 = episode.start_pose.astype(jnp.float32)
-    init = (pose0, init_carry, jnp.asarray(False), jnp.asarray(0, jnp.int32),
-            jnp.asarray(0, jnp.int32))
-    (_, _, _, n, hits), (pos, acts) = jax.lax.scan(body, init, jnp.arange(max_steps))
-    return {"positions": jnp.concatenate([pose0[None, :3], pos]), "num_steps": n,
-            "collisions": hits, "actions": acts}
-
-
 def route_length(episode: Episode) -> jnp.ndarray:
     """Length (m) of the reference polyline."""
     seg = jnp.linalg.norm(episode.reference[1:] - episode.reference[:-1], axis=-1)
     return jnp.sum(jnp.where(jnp.arange(seg.shape[0]) < episode.reference_len - 1, seg, 0.0))
-
-
-def report(split_name: str, env_cfg: EnvConfig, num_episodes: int, seed: int = 0) -> dict:
-    """Expert and baseline metrics of a split under kinematic dynamics (percent / metres)."""
-    episodes, ok = make_split(split_name, num_episodes, env_cfg, with_valid=True)
-    preset, steps, margin = env_cfg.preset, env_cfg.max_steps, env_cfg.collision_margin
-    aerial = env_cfg.protocol == "aerialvln"
-
-    def score(roll, ep):
-        ref = (ep.reference, ep.reference_len) if aerial else (None, None)
-        return metrics.episode_metrics(roll["positions"], roll["num_steps"], ep.goal, *ref,
-                                       protocol=env_cfg.protocol,
-                                       success_radius=env_cfg.success_radius)
-
-    def run(ep, key, name):
-        if name == "expert":
-            carry, fn = expert_policy(ep, preset)
-        else:
-            carry, fn = (), action_policy(baseline_action_fn(name, preset))
-        roll = simulate(ep, fn, preset, steps, key, carry, margin)
-        return score(roll, ep), roll["num_steps"], roll["collisions"]
-
-    out = {"split": split_name, "preset": preset, "episodes": num_episodes,
-           "valid_routes": float(jnp.mean(ok)),
-           "route_length_m": float(jnp.mean(jax.vmap(route_length)(episodes))),
-           "start_goal_m": float(jnp.mean(jnp.linalg.norm(
-               episodes.goal[:, :2] - episodes.start_pose[:, :2], axis=-1))),
-           "subgoals": float(jnp.mean(jnp.sum(episodes.subgoal_valid, -1)))}
-    keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
-    for name in ("expert", "random", "stop", "forward"):
-        fn = jax.jit(jax.vmap(functools.partial(run, name=name)))
-        m, n, hits = fn(episodes, keys)
-        row = {k: float(v) for k, v in metrics.aggregate(m).items()}
-        row.update(mean_steps=float(jnp.mean(n)), collisions=float(jnp.mean(hits)))
-        if name == "expert":
-            out["expert"] = row
-        else:
-            out.setdefault("baselines", {})[name] = row
-    return out
