@@ -12,6 +12,7 @@ from s2d_jax.configs import EnvConfig, NoiseParams, apply_overrides
 from s2d_jax.envs import actions, make, splits
 from s2d_jax.envs.nav_env import NavEnv, to_episode_frame
 from s2d_jax.envs.types import Scene
+from s2d_jax.rl import rewards
 
 B = 8
 
@@ -167,6 +168,24 @@ def test_episode_frame_and_privileged_info(env, fns, episodes):
     np.testing.assert_allclose(est[moved, 1], 0.0, atol=1e-4)
     p = jnp.array([3.0, 4.0, 5.0, 0.5])
     np.testing.assert_allclose(to_episode_frame(p, p), 0.0, atol=1e-6)
+
+
+def test_env_reward_is_the_shared_progress_and_goal_terms(env, fns, episodes):
+    """State.reward is r_prog + r_goal at unit weights (ε_n = 1 m, ε_g = the success
+    radius), by the functions the composite reward uses; STOP within the radius pays 1."""
+    reset, step = fns
+    near = episodes.replace(goal=episodes.start_pose[:, :3] + jnp.array([5.0, 0.0, 0.0]))
+    state = reset(jax.random.split(jax.random.PRNGKey(9), B), near, ZERO_NOISE)
+    for a in (1, 2, 0):  # forward, turn, STOP
+        act = jnp.full((B,), a, jnp.int32)
+        nxt = step(state, act)
+        want = (rewards.progress_reward(state.info["dist"], nxt.info["dist"],
+                                        state.info["d_start"], 1.0, 1.0)
+                + rewards.goal_reward(act == 0, nxt.info["dist"], env.config.success_radius,
+                                      1.0))
+        np.testing.assert_allclose(np.asarray(nxt.reward), np.asarray(want), atol=1e-6)
+        state = nxt
+    assert np.all(np.asarray(state.reward) >= 1.0)  # every STOP within 20 m of the goal
 
 
 def _assert_same_obs(a, b, when):

@@ -11,8 +11,9 @@ may read). Privileged quantities — the true pose, the goal, distances — stay
 
 ``state.reward`` is the simulator-side part of the paper's reward that needs
 no learned model: r_prog + r_goal with unit weights (Eqs. r_prog, r_goal,
-λ_p = λ_g = 1, ε_g = success radius). The full composite reward (semantic and
-path terms with the frozen image encoder) is computed by ``s2d_jax.rl``.
+λ_p = λ_g = 1, ε_n = 1 m, ε_g = success radius), by the same functions
+(:mod:`s2d_jax.envs.rewards`) as the composite reward. The full composite reward
+(semantic and path terms with the frozen image encoder) is computed by ``s2d_jax.rl``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State
 
 from s2d_jax.configs import EnvConfig, NoiseParams
-from s2d_jax.envs import actions, camera, perception, scene, splits, uav
+from s2d_jax.envs import actions, camera, perception, rewards, scene, splits, uav
 from s2d_jax.envs.types import Episode, Observation
 
 MIN_ALTITUDE = 1.0  # m; a set-point below this is a collision with the ground
@@ -146,9 +147,9 @@ class NavEnv(Env):
         done = (~active) | (active & (is_stop | timeout | hit_end))
 
         # r_prog + r_goal with unit weights (paper Eqs. r_prog, r_goal), simulator side.
-        d_norm = jnp.maximum(info["d_start"], 1.0)
-        r_prog = (jnp.clip(info["dist"] / d_norm, 0, 1) - jnp.clip(dist / d_norm, 0, 1))
-        r_goal = (is_stop & (dist <= cfg.success_radius)).astype(jnp.float32)
+        r_prog = rewards.progress_reward(info["dist"], dist, info["d_start"], lam_p=1.0,
+                                         eps_n=1.0)
+        r_goal = rewards.goal_reward(is_stop, dist, cfg.success_radius, lam_g=1.0)
         reward = jnp.where(active, r_prog + r_goal, 0.0)
 
         new_info = dict(info, pose=new_pose, drift=drift, step=t, dist=dist,

@@ -46,6 +46,14 @@ import jax.numpy as jnp
 
 from s2d_jax.configs import RewardParams
 
+# r_prog and r_goal need only the simulator's distances: one definition, shared with the
+# env's own State.reward (pinned API names, re-exported here).
+from s2d_jax.envs.rewards import goal_reward, normalized_distance, progress_reward
+
+__all__ = ["RewardState", "composite_reward", "deviation_penalty", "deviation_update",
+           "goal_reward", "init_reward_state", "normalized_distance", "progress_reward",
+           "revisit_indicator", "revisit_penalty", "semantic_delta_reward", "semantic_reward"]
+
 _COS_EPS = 1e-8
 
 
@@ -54,24 +62,6 @@ def _cos(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     num = jnp.sum(a * b, axis=-1)
     den = jnp.linalg.norm(a, axis=-1) * jnp.linalg.norm(b, axis=-1)
     return num / jnp.maximum(den, _COS_EPS)
-
-
-def normalized_distance(d, d_start, eps_n):
-    """d̄ = clip(d / D_ξ, 0, 1) with D_ξ = max(d(s_1, g), ε_n)."""
-    d_xi = jnp.maximum(d_start, eps_n)
-    return jnp.clip(d / d_xi, 0.0, 1.0)
-
-
-def progress_reward(d_t, d_next, d_start, lam_p, eps_n):
-    """r_prog = λ_p (d̄_t − d̄_{t+1})."""
-    return lam_p * (normalized_distance(d_t, d_start, eps_n)
-                    - normalized_distance(d_next, d_start, eps_n))
-
-
-def goal_reward(is_stop, d_next, eps_g, lam_g):
-    """r_goal = λ_g if a_t = STOP and d(s_{t+1}, g) ≤ ε_g, else 0."""
-    hit = jnp.logical_and(is_stop, d_next <= eps_g)
-    return jnp.where(hit, lam_g, 0.0)
 
 
 def deviation_update(n_dev, d_t, d_next, eps_d):

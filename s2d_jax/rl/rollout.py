@@ -44,7 +44,6 @@ class Transition(NamedTuple):
     label: jnp.ndarray  # [B] int32 expert label
     logits: jnp.ndarray  # [B, A]
     mask: jnp.ndarray  # [B] bool, the env was live when the action was taken
-    env_reward: jnp.ndarray  # [B] simulator-side r_prog + r_goal
     pose: jnp.ndarray  # [B, 4] true pose after the action
     dist: jnp.ndarray  # [B] distance to goal after the action
     extras: dict  # reward terms etc. from ``step_hook``
@@ -79,7 +78,7 @@ def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
             with jax.named_scope("reward"):
                 hook_carry, extras = step_hook(hook_carry, state, act, next_state)
         tr = Transition(obs=state.obs, action=act.action, label=act.label, logits=act.logits,
-                        mask=state.done < 0.5, env_reward=next_state.reward,
+                        mask=state.done < 0.5,
                         pose=next_state.info["pose"], dist=next_state.info["dist"],
                         extras=extras, aux=act.aux)
         return (agent_carry, hook_carry, next_state), tr
