@@ -104,7 +104,7 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
             used = sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(s.obs))
             return s, used
         s, used = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return s.info["pose"], used
+        return s.info.pose, used
 
     return b * steps / _time(run, state, jax.random.PRNGKey(2), repeats=repeats)
 

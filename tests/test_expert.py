@@ -91,7 +91,7 @@ def _fly(env_name, agent, episode, n_env, steps):
     state0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n_env), eps)
     roll = rollout.unroll(env, agent, state0, jax.random.PRNGKey(1), steps)
     return (np.asarray(roll.transitions.action).T, np.asarray(rollout.positions(roll)),
-            np.asarray(roll.num_steps), np.asarray(roll.final_state.info["collisions"]))
+            np.asarray(roll.num_steps), np.asarray(roll.final_state.info.collisions))
 
 
 @pytest.mark.parametrize("preset, expected", [

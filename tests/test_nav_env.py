@@ -11,6 +11,7 @@ import pytest
 from s2d_jax.configs import EnvConfig, NoiseParams, apply_overrides
 from s2d_jax.envs import actions, make, splits
 from s2d_jax.envs.nav_env import NavEnv, to_episode_frame
+from s2d_jax.envs.state import NavInfo
 from s2d_jax.envs.types import Scene
 from s2d_jax.rl import rewards
 
@@ -69,7 +70,7 @@ def test_reset_and_step_shapes_no_nan(env, fns, episodes):
         state = step(state, a)
         for leaf in jax.tree.leaves(state.obs):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64))), "non-finite observation"
-    assert np.all(np.asarray(state.info["step"]) == 4)
+    assert np.all(np.asarray(state.info.step) == 4)
     assert np.all(np.isfinite(np.asarray(state.reward)))
 
 
@@ -88,11 +89,11 @@ def test_every_action_moves_as_its_table_says(fns, episodes):
         state = step(state, jnp.asarray(acts_p, jnp.int32))
         for b in range(len(acts)):
             want = np.asarray(actions.target_pose(eps.start_pose[b], acts[b], "openfly"))
-            got = np.asarray(state.info["pose"][b])
+            got = np.asarray(state.info.pose[b])
             if acts[b] == actions.STOP:
                 want = np.asarray(eps.start_pose[b])
             np.testing.assert_allclose(got, want, atol=1e-4, err_msg=f"action {acts[b]}")
-        assert int(np.asarray(state.info["collisions"]).sum()) == 0
+        assert int(np.asarray(state.info.collisions).sum()) == 0
 
 
 def test_table_semantics_by_hand():
@@ -130,12 +131,12 @@ def test_move_into_a_box_is_blocked_and_counted(env, fns, episodes):
     # (-> 106) cross it and are blocked; forward 3 m (-> 103) and down 3 m are free.
     acts = jnp.array([9, 8, 1, 5, 9, 9, 9, 9], jnp.int32)
     state = step(state, acts)
-    coll = np.asarray(state.info["collisions"])
+    coll = np.asarray(state.info.collisions)
     np.testing.assert_array_equal(coll, [1, 1, 0, 0, 1, 1, 1, 1])
-    np.testing.assert_allclose(np.asarray(state.info["pose"][0]), start[0], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(state.info["pose"][2, 0]), 103.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(state.info.pose[0]), start[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.info.pose[2, 0]), 103.0, atol=1e-5)
     state = step(state, acts)
-    assert int(np.asarray(state.info["collisions"])[0]) == 2  # counted again
+    assert int(np.asarray(state.info.collisions)[0]) == 2  # counted again
     assert np.all(np.asarray(state.done) == 0.0)  # terminate_on_collision is off
 
 
@@ -146,14 +147,14 @@ def test_stop_timeout_and_done_is_absorbing(env, fns, episodes):
     state = step(state, stop_first)
     done = np.asarray(state.done)
     assert done[0] == 1.0 and np.all(done[1:] == 0.0)
-    assert bool(state.info["stopped"][0])
-    frozen = jax.tree.map(lambda x: np.asarray(x[0]), state.info["pose"])
+    assert bool(state.info.stopped[0])
+    frozen = jax.tree.map(lambda x: np.asarray(x[0]), state.info.pose)
     for _ in range(env.config.max_steps):
         state = step(state, jnp.full((B,), 9, jnp.int32))
     # Episode 0 stayed put after STOP; every episode ended at the step limit.
-    np.testing.assert_allclose(np.asarray(state.info["pose"][0]), frozen)
+    np.testing.assert_allclose(np.asarray(state.info.pose[0]), frozen)
     assert np.all(np.asarray(state.done) == 1.0)
-    steps = np.asarray(state.info["step"])
+    steps = np.asarray(state.info.step)
     assert steps[0] == 1 and np.all(steps[1:] == env.config.max_steps)
 
 
@@ -162,12 +163,51 @@ def test_episode_frame_and_privileged_info(env, fns, episodes):
     state = reset(jax.random.split(jax.random.PRNGKey(4), B), episodes, ZERO_NOISE)
     state = step(state, jnp.ones((B,), jnp.int32))  # forward 3 m
     est = np.asarray(state.obs.pose_est)
-    moved = np.asarray(state.info["collisions"]) == 0
+    moved = np.asarray(state.info.collisions) == 0
     # In the episode frame a forward move is +x, whatever the world yaw.
     np.testing.assert_allclose(est[moved, 0], 3.0, atol=1e-4)
     np.testing.assert_allclose(est[moved, 1], 0.0, atol=1e-4)
     p = jnp.array([3.0, 4.0, 5.0, 0.5])
     np.testing.assert_allclose(to_episode_frame(p, p), 0.0, atol=1e-6)
+
+
+def test_info_is_a_typed_nav_info(fns, episodes):
+    """``state.info`` is a NavInfo: fields are attributes, a misspelt one is an
+    AttributeError, and item access (the wrappers' keys) never reaches a field."""
+    reset, step = fns
+    state = reset(jax.random.split(jax.random.PRNGKey(7), B), episodes, ZERO_NOISE)
+    state = step(state, jnp.ones((B,), jnp.int32))
+    assert isinstance(state.info, NavInfo) and state.info.extras == {}
+    chex.assert_shape(state.info.pose, (B, 4))
+    with pytest.raises(AttributeError, match="postion"):
+        state.info.postion  # noqa: B018
+    with pytest.raises(KeyError, match=r"read info\.pose"):
+        state.info["pose"]  # noqa: B018
+    with pytest.raises(KeyError, match="info.replace"):
+        state.info["dist"] = state.info.dist
+
+
+def test_brax_training_wrappers_carry_the_info(env):
+    """brax's Vmap/Episode/AutoReset wrappers (``wrap``) and its EvalWrapper keep their
+    bookkeeping in ``state.info`` by item access; on a NavInfo it lands in ``extras`` and the
+    env's own fields stay typed."""
+    from brax.envs.wrappers import training
+
+    n, length = 4, 3
+    wrapped = training.EvalWrapper(training.wrap(env, episode_length=length))
+    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    state = reset(jax.random.split(jax.random.PRNGKey(8), n))
+    assert isinstance(state.info, NavInfo)
+    assert {"steps", "truncation", "first_obs", "eval_metrics"} <= set(state.info.extras)
+    for t in range(length + 1):
+        state = step(state, jnp.ones((n,), jnp.int32))  # forward: never a STOP
+        if t == length - 1:  # the episode wrapper's limit: truncated, done
+            np.testing.assert_array_equal(np.asarray(state.info["truncation"]), 1.0)
+            np.testing.assert_array_equal(np.asarray(state.done), 1.0)
+    assert isinstance(state.info, NavInfo)
+    np.testing.assert_array_equal(np.asarray(state.info["steps"]), 1.0)  # auto-reset, 1 step
+    chex.assert_shape([state.info.pose, state.info.drift], (n, 4))
+    np.testing.assert_array_equal(np.asarray(state.info["eval_metrics"].episode_steps), length)
 
 
 def test_env_reward_is_the_shared_progress_and_goal_terms(env, fns, episodes):
@@ -179,9 +219,9 @@ def test_env_reward_is_the_shared_progress_and_goal_terms(env, fns, episodes):
     for a in (1, 2, 0):  # forward, turn, STOP
         act = jnp.full((B,), a, jnp.int32)
         nxt = step(state, act)
-        want = (rewards.progress_reward(state.info["dist"], nxt.info["dist"],
-                                        state.info["d_start"], 1.0, 1.0)
-                + rewards.goal_reward(act == 0, nxt.info["dist"], env.config.success_radius,
+        want = (rewards.progress_reward(state.info.dist, nxt.info.dist,
+                                        state.info.d_start, 1.0, 1.0)
+                + rewards.goal_reward(act == 0, nxt.info.dist, env.config.success_radius,
                                       1.0))
         np.testing.assert_allclose(np.asarray(nxt.reward), np.asarray(want), atol=1e-6)
         state = nxt
@@ -217,14 +257,14 @@ def test_observation_does_not_see_the_hidden_goal(env, fns, episodes):
     a, b = reset(keys, episodes, noisy), reset(keys, moved, noisy)
     _assert_same_obs(a.obs, b.obs, "after reset")
     # the hidden goal really changed what the simulator knows: d(s_1, g) differs everywhere
-    assert np.all(np.abs(np.asarray(a.info["d_start"]) - np.asarray(b.info["d_start"])) > 1e-3)
+    assert np.all(np.abs(np.asarray(a.info.d_start) - np.asarray(b.info.d_start)) > 1e-3)
     rng = np.random.default_rng(6)
     for t in range(3):
         act = jnp.asarray(rng.integers(1, env.action_size, B), jnp.int32)  # no STOP
         a, b = step(a, act), step(b, act)
         _assert_same_obs(a.obs, b.obs, f"after step {t + 1}")
-        np.testing.assert_array_equal(np.asarray(a.info["pose"]), np.asarray(b.info["pose"]))
-        assert np.all(np.abs(np.asarray(a.info["dist"]) - np.asarray(b.info["dist"])) > 1e-3)
+        np.testing.assert_array_equal(np.asarray(a.info.pose), np.asarray(b.info.pose))
+        assert np.all(np.abs(np.asarray(a.info.dist) - np.asarray(b.info.dist)) > 1e-3)
     assert not np.allclose(np.asarray(a.reward), np.asarray(b.reward))
 
 

@@ -244,7 +244,7 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fu
     for name, v in fused.extras.items():
         np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
     # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
-    goal = np.asarray(fused_roll.final_state.info["episode"].goal, np.float64)  # [B, 3]
+    goal = np.asarray(fused_roll.final_state.info.episode.goal, np.float64)  # [B, 3]
     d_start = np.linalg.norm(np.asarray(fused_roll.start_pose)[:, :3] - goal, axis=-1)
     d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
     np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
@@ -337,7 +337,7 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
         s0 = trainer.reset_batch(jax.random.split(key)[0], eps, nz)
         s1 = jax.vmap(trainer.env.step)(s0, jnp.ones((n,), jnp.int32))
         return (trainer.evaluate(p, eps, key, nz), s0.obs.rgb, s0.obs.proposals,
-                s1.obs.pose_est, s1.info["collisions"])
+                s1.obs.pose_est, s1.info.collisions)
 
     # One compiled sweep over (parameter set, noise level) pairs.
     out, rgb, props, pose_est, coll = jax.device_get(jax.jit(jax.vmap(sweep_row))(stacked, noise))
@@ -404,12 +404,12 @@ def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, f
     start = np.asarray(roll.start_pose)
     final = np.where((t > 0)[:, None], pose[np.maximum(t - 1, 0), np.arange(len(t)), :3],
                      start[:, :3])
-    goal = np.asarray(roll.final_state.info["episode"].goal)
+    goal = np.asarray(roll.final_state.info.episode.goal)
     ne = np.linalg.norm(final - goal, axis=-1)
     sr = 100.0 * np.mean(ne < CFG.env.success_radius)
     assert sr > 0.0  # not vacuous: at least one of the 4 trajectories ends in the radius
     assert float(m["train/sr"]) == pytest.approx(sr, abs=1e-4)
-    stopped = np.asarray(roll.final_state.info["stopped"])
+    stopped = np.asarray(roll.final_state.info.stopped)
     sig = 100.0 * np.mean(stopped & (ne <= CFG.env.success_radius))
     assert float(m["train/stop_in_goal"]) == pytest.approx(sig, abs=1e-4)
     # The evaluation's per-episode metrics of the same positions give the same SR.

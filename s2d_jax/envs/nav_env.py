@@ -7,7 +7,8 @@ episodes and noise levels batch together.
 
 ``state.obs`` is an :class:`~s2d_jax.envs.types.Observation` (what the policy
 may read). Privileged quantities — the true pose, the goal, distances — stay in
-``state.info``; policy code never reads them.
+``state.info``, a typed :class:`~s2d_jax.envs.state.NavInfo`; policy code never
+reads them.
 
 ``state.reward`` is the simulator-side part of the paper's reward that needs
 no learned model: r_prog + r_goal with unit weights (Eqs. r_prog, r_goal,
@@ -24,6 +25,7 @@ from brax.envs.base import Env, State
 
 from s2d_jax.configs import EnvConfig, NoiseParams
 from s2d_jax.envs import actions, camera, perception, rewards, scene, splits, uav
+from s2d_jax.envs.state import NavInfo
 from s2d_jax.envs.types import Episode, Observation
 
 MIN_ALTITUDE = 1.0  # m; a set-point below this is a collision with the ground
@@ -94,12 +96,9 @@ class NavEnv(Env):
         t = jnp.zeros((), jnp.int32)
         dist = goal_distance(pose[:3], episode.goal, self._cfg.protocol)
         obs = self._observe(key_obs, pose, drift, episode, noise, t)
-        info = {
-            "episode": episode, "noise": noise, "rng": key_next,
-            "pose": pose, "drift": drift, "step": t,
-            "d_start": dist, "dist": dist, "collisions": jnp.zeros((), jnp.int32),
-            "stopped": jnp.zeros((), bool), "blocked": jnp.zeros((), bool),
-        }
+        info = NavInfo(episode=episode, noise=noise, rng=key_next, pose=pose, drift=drift,
+                       step=t, d_start=dist, dist=dist, collisions=jnp.zeros((), jnp.int32),
+                       stopped=jnp.zeros((), bool), blocked=jnp.zeros((), bool))
         metrics = {"collisions": jnp.zeros((), jnp.float32), "dist": dist}
         return State(pipeline_state, obs, jnp.zeros((), jnp.float32),
                      jnp.zeros((), jnp.float32), metrics, info)
@@ -110,11 +109,11 @@ class NavEnv(Env):
         if not isinstance(action, jax.core.Tracer):
             actions.check_action_id(int(action), cfg.preset)
         action = jnp.asarray(action, jnp.int32)
-        info = state.info
-        episode: Episode = info["episode"]
+        info: NavInfo = state.info
+        episode = info.episode
         active = state.done < 0.5
         is_stop = action == actions.STOP
-        pose = info["pose"]
+        pose = info.pose
 
         target = actions.target_pose(pose, action, cfg.preset)
         blocked = (~is_stop) & active & (
@@ -132,30 +131,32 @@ class NavEnv(Env):
         else:
             new_pose = uav.kinematic_fly(pose, target)
 
-        key_drift, key_obs, key_next = jax.random.split(info["rng"], 3)
+        key_drift, key_obs, key_next = jax.random.split(info.rng, 3)
         # Onboard estimate: a random walk accumulates per executed action (yaw at σ/10 rad).
-        sigma = info["noise"].pose_drift_sigma
+        sigma = info.noise.pose_drift_sigma
         step_noise = jax.random.normal(key_drift, (4,)) * sigma * jnp.array([1, 1, 1, 0.1])
-        drift = info["drift"] + jnp.where(moving, step_noise, 0.0)
-        t = info["step"] + active.astype(jnp.int32)
-        obs = self._observe(key_obs, new_pose, drift, episode, info["noise"], t)
+        drift = info.drift + jnp.where(moving, step_noise, 0.0)
+        t = info.step + active.astype(jnp.int32)
+        obs = self._observe(key_obs, new_pose, drift, episode, info.noise, t)
 
         dist = goal_distance(new_pose[:3], episode.goal, cfg.protocol)
-        collisions = info["collisions"] + blocked.astype(jnp.int32)
+        collisions = info.collisions + blocked.astype(jnp.int32)
         timeout = t >= cfg.max_steps
         hit_end = blocked & cfg.terminate_on_collision
         done = (~active) | (active & (is_stop | timeout | hit_end))
 
         # r_prog + r_goal with unit weights (paper Eqs. r_prog, r_goal), simulator side.
-        r_prog = rewards.progress_reward(info["dist"], dist, info["d_start"], lam_p=1.0,
-                                         eps_n=1.0)
+        r_prog = rewards.progress_reward(info.dist, dist, info.d_start, lam_p=1.0, eps_n=1.0)
         r_goal = rewards.goal_reward(is_stop, dist, cfg.success_radius, lam_g=1.0)
         reward = jnp.where(active, r_prog + r_goal, 0.0)
 
-        new_info = dict(info, pose=new_pose, drift=drift, step=t, dist=dist,
-                        collisions=collisions, rng=key_next, blocked=blocked,
-                        stopped=info["stopped"] | (active & is_stop))
-        metrics = {"collisions": collisions.astype(jnp.float32), "dist": dist}
+        # extras copied: brax's wrappers write their keys into it in place.
+        new_info = info.replace(pose=new_pose, drift=drift, step=t, dist=dist,
+                                collisions=collisions, rng=key_next, blocked=blocked,
+                                stopped=info.stopped | (active & is_stop),
+                                extras=dict(info.extras))
+        # Keys a wrapper added (brax's EvalWrapper: 'reward') are kept, as brax's envs do.
+        metrics = dict(state.metrics, collisions=collisions.astype(jnp.float32), dist=dist)
         return state.replace(pipeline_state=pipeline_state, obs=obs, reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=new_info)
 

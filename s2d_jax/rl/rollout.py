@@ -79,7 +79,7 @@ def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
                 hook_carry, extras = step_hook(hook_carry, state, act, next_state)
         tr = Transition(obs=state.obs, action=act.action, label=act.label, logits=act.logits,
                         mask=state.done < 0.5,
-                        pose=next_state.info["pose"], dist=next_state.info["dist"],
+                        pose=next_state.info.pose, dist=next_state.info.dist,
                         extras=extras, aux=act.aux)
         return (agent_carry, hook_carry, next_state), tr
 
@@ -101,7 +101,7 @@ def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
 
 def finish(state0, carry, trs) -> Rollout:
     final = carry[2]
-    return Rollout(trs, state0.info["pose"], final, final.info["step"])
+    return Rollout(trs, state0.info.pose, final, final.info.step)
 
 
 def positions(rollout: Rollout) -> jnp.ndarray:
@@ -173,13 +173,13 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
 
 def _expert_init(state) -> expert.ExpertCarry:
     """Batched :func:`expert.expert_init` of a batched env state."""
-    return jax.vmap(expert.expert_init)(state.info["episode"])
+    return jax.vmap(expert.expert_init)(state.info.episode)
 
 
 def _expert_actions(ec, state, preset: str):
     """Batched :func:`expert.expert_step` from the true poses: (carry, action [B] int32)."""
     return jax.vmap(expert.expert_step, in_axes=(0, 0, 0, None))(
-        ec, state.info["pose"], state.info["episode"], preset)
+        ec, state.info.pose, state.info.episode, preset)
 
 
 def expert_agent(preset: str) -> Agent:
@@ -208,7 +208,7 @@ def baseline_agent(kinds: jnp.ndarray, preset: str) -> Agent:
         b = state.done.shape[0]
         carry, expert_action = _expert_actions(carry, state, preset)
         keys = jax.random.split(key, b)
-        choices = jnp.stack([jax.vmap(fn)(keys, state.info["step"]).astype(jnp.int32)
+        choices = jnp.stack([jax.vmap(fn)(keys, state.info.step).astype(jnp.int32)
                              for fn in scripted] + [expert_action])
         action = jnp.take_along_axis(choices, kinds[None, :], axis=0)[0]
         return carry, Act(action, jnp.zeros((b, n)), action)

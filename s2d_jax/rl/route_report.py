@@ -32,7 +32,7 @@ def rollout_metrics(env: NavEnv, agent: rollout.Agent, episodes: Episode, key) -
     score = lambda p, n, g, *r: metrics.episode_metrics(
         p, n, g, *r, protocol=cfg.protocol, success_radius=cfg.success_radius)
     per = jax.vmap(score)(rollout.positions(roll), roll.num_steps, episodes.goal, *ref)
-    return dict(per, steps=roll.num_steps, collisions=roll.final_state.info["collisions"])
+    return dict(per, steps=roll.num_steps, collisions=roll.final_state.info.collisions)
 
 
 def baseline_metrics(env: NavEnv, episodes: Episode, key) -> dict:

@@ -198,10 +198,10 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
 
         def hook(rstate, state, act, next_state):
             emb_next = encode_views(clip_params, next_state.obs.rgb)
-            t = state.info["step"] + 1  # paper's 1-based step of this action
+            t = state.info.step + 1  # paper's 1-based step of this action
             rstate_new, terms = step_terms(
-                rstate, t, act.action == 0, state.info["dist"], next_state.info["dist"],
-                state.info["d_start"], next_state.obs.pose_est[:, :3], emb_next, txt_emb,
+                rstate, t, act.action == 0, state.info.dist, next_state.info.dist,
+                state.info.d_start, next_state.obs.pose_est[:, :3], emb_next, txt_emb,
                 rparams)
             live = state.done < 0.5
             rstate_new = jax.tree.map(
@@ -331,9 +331,9 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         # train/sr is the benchmark's SR (the protocol's final-position test, STOP or not),
         # computed by the same function evaluation uses; train/stop_in_goal is what r_goal
         # pays for: STOP executed within the success radius.
-        per = score(roll, roll.final_state.info["episode"], with_reference=False)
-        stop_in_goal = roll.final_state.info["stopped"] & (
-            roll.final_state.info["dist"] <= env_cfg.success_radius)
+        per = score(roll, roll.final_state.info.episode, with_reference=False)
+        stop_in_goal = roll.final_state.info.stopped & (
+            roll.final_state.info.dist <= env_cfg.success_radius)
         out.update({"train/return": jnp.mean(returns), "train/return_std": jnp.std(returns),
                     "train/sr": 100.0 * jnp.mean(per["success"]),
                     "train/stop_in_goal": 100.0 * jnp.mean(stop_in_goal.astype(jnp.float32)),
@@ -357,7 +357,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
         per = dict(score(roll, episodes), steps=roll.num_steps.astype(jnp.float32),
-                   collisions=roll.final_state.info["collisions"].astype(jnp.float32))
+                   collisions=roll.final_state.info.collisions.astype(jnp.float32))
         return per, roll
 
     def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):

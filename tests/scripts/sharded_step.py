@@ -85,7 +85,7 @@ def sharded_episodes(trainer, cfg, key):
     from s2d_jax.envs import splits
 
     eps = splits.sample_split_episodes(key, "train", cfg.bc.batch, cfg.env)[0]
-    return trainer.reset_batch(key, eps).info["pose"]
+    return trainer.reset_batch(key, eps).info.pose
 
 
 if __name__ == "__main__":
