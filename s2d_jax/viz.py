@@ -14,7 +14,8 @@ import matplotlib.patches as mpatches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from s2d_jax.envs.semantics import CATEGORIES, COLOR_RGB, COLORS  # noqa: E402
+from s2d_jax.envs.semantics import COLOR_RGB  # noqa: E402
+from s2d_jax.interface import CATEGORIES, COLORS  # noqa: E402
 
 
 def plot_curves(history: dict[str, list[tuple[int, float]]], path: str, title: str) -> None:

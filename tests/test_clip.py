@@ -166,7 +166,8 @@ def views():
 
 
 def test_make_clip_batch(views):
-    from s2d_jax.envs import language, semantics
+    from s2d_jax import interface
+    from s2d_jax.envs import language
 
     env, (images, tokens, masks, n_vis) = views
     assert images.shape == (8, env.camera.height, env.camera.width, 3)
@@ -179,7 +180,7 @@ def test_make_clip_batch(views):
     # k <= 8 landmarks.
     assert env.task.max_tokens == 48 and n_vis.max() <= 8, n_vis
     assert n_vis.max() >= 2, n_vis  # the batch has views with several landmarks
-    colours = set(semantics.COLORS)
+    colours = set(interface.COLORS)
     for i in range(8):
         text = vocab.decode(tokens[i], masks[i])
         # "only plain buildings" exactly when no landmark is visible

@@ -3,9 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from s2d_jax import interface
 from s2d_jax.configs import ModelConfig
 from s2d_jax.envs import language as L
-from s2d_jax.envs import semantics
 
 V = L.default_vocabulary()
 
@@ -18,7 +18,7 @@ def test_vocabulary_layout_and_size():
     L.default_vocabulary.cache_clear()
     assert L.default_vocabulary() == V
     # Multi-word category names are several words; every colour is a word.
-    for name in semantics.CATEGORIES + semantics.COLORS:
+    for name in interface.CATEGORIES + interface.COLORS:
         assert all(w in V.index for w in name.split())
     assert "clock tower" not in V.index
 
@@ -78,12 +78,12 @@ def test_describe_view():
     # All 7 landmarks visible need > 20 slots: whole objects are dropped, never half.
     ids, mask = fn(cat, col, cat > 0, 20, key)
     text = V.decode(ids, mask)
-    names = [f"{semantics.COLORS[c]} {semantics.CATEGORIES[k]}"
+    names = [f"{interface.COLORS[c]} {interface.CATEGORIES[k]}"
              for k, c in zip(cat.tolist(), col.tolist(), strict=True) if k > 0]
     shown = [n for n in names if n in text]
     assert 2 <= len(shown) < len(names) and int(np.asarray(mask).sum()) <= 20
     assert text.count(" and ") == len(shown) - 1
-    assert not text.endswith(("a", "an", "and") + tuple(semantics.COLORS))
+    assert not text.endswith(("a", "an", "and") + tuple(interface.COLORS))
     ids, mask = fn(cat, col, jnp.zeros(8, bool), 20, key)
     assert V.decode(ids, mask) == "only plain buildings"
 

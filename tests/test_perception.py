@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from s2d_jax import interface
 from s2d_jax.configs import CameraConfig, NoiseParams, PerceptionConfig, SceneConfig
 from s2d_jax.envs import camera as cm
 from s2d_jax.envs import perception as pc
 from s2d_jax.envs import scene as sc
-from s2d_jax.envs import semantics
 from s2d_jax.envs.types import Scene
 
 # 12 × 8 pixels, fov 90: f = 6 px. Camera at (0, 0, 10) facing +x. A box face at distance x
@@ -64,9 +64,9 @@ def test_detect_boxes_descriptors_ids(view, detect):
     np.testing.assert_array_equal(np.asarray(ids), [0, 1, -1, -1])  # largest first
     np.testing.assert_array_equal(np.asarray(props.valid), [True, True, False, False])
     np.testing.assert_array_equal(np.asarray(props.box), [BOX_A, BOX_B, [0] * 4, [0] * 4])
-    assert props.box.dtype == jnp.int32 and props.desc.shape == (4, semantics.DESC_DIM)
+    assert props.box.dtype == jnp.int32 and props.desc.shape == (4, interface.DESC_DIM)
     d = np.asarray(props.desc)
-    nc = semantics.NUM_CATEGORIES
+    nc = interface.NUM_CATEGORIES
     assert d[0, 3] == 1 and d[0, nc + 1] == 1 and d[0].sum() == 2  # category 3, colour 1
     assert d[1, 5] == 1 and d[1, nc + 6] == 1 and d[1].sum() == 2  # category 5, colour 6
     assert np.all(d[2:] == 0)
@@ -100,7 +100,7 @@ def test_label_noise_one_changes_every_category(city_view, detect):
     v = np.asarray(clean.valid)
     assert v.sum() >= 3
     np.testing.assert_array_equal(np.asarray(ids), np.asarray(ids_n))
-    nc = semantics.NUM_CATEGORIES
+    nc = interface.NUM_CATEGORIES
     cat_c = np.asarray(clean.desc[:, :nc]).argmax(-1)[v]
     cat_n = np.asarray(noisy.desc[:, :nc]).argmax(-1)[v]
     np.testing.assert_array_equal(cat_c, np.asarray(s.category)[np.asarray(ids)[v]])
@@ -139,7 +139,7 @@ def test_jit_vmap_once(city_view):
                         image_sigma=jnp.zeros(b), pose_drift_sigma=jnp.zeros(b))
     mention = s.category > 0
     det, gr = batch(insts, depths, keys, noise, mention)
-    assert det.box.shape == (b, 4, 4) and det.desc.shape == (b, 4, semantics.DESC_DIM)
+    assert det.box.shape == (b, 4, 4) and det.desc.shape == (b, 4, interface.DESC_DIM)
     assert gr.box.shape == (b, 3, 4) and gr.valid.shape == (b, 3)
     n_valid = np.asarray(det.valid).sum(-1)
     assert n_valid[0] >= 3 and n_valid[2] == 0 and n_valid[1] <= n_valid[0]

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from s2d_jax.configs import CameraConfig, EnvConfig, ModelConfig, PerceptionConfig
-from s2d_jax.envs.semantics import DESC_DIM
-from s2d_jax.envs.types import Grounding, Observation, Proposals
+from s2d_jax.interface import DESC_DIM, Grounding, Observation, Proposals
 from s2d_jax.models import policy as P
 
 ENV = EnvConfig(camera=CameraConfig(width=16, height=16),

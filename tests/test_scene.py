@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from s2d_jax import interface
 from s2d_jax.configs import SceneConfig
 from s2d_jax.envs import scene as sc
 from s2d_jax.envs import semantics
@@ -32,7 +33,7 @@ def test_shapes_and_layout(scenes):
     assert s.category.dtype == np.int32 and s.color.dtype == np.int32 and s.valid.dtype == bool
     L = CFG.num_landmarks
     assert np.all(s.valid[:, :L]) and np.all(s.category[:, :L] >= 1)
-    assert np.all(s.category[:, :L] < semantics.NUM_CATEGORIES)
+    assert np.all(s.category[:, :L] < interface.NUM_CATEGORIES)
     assert np.all(s.color[:, :L] < semantics.NUM_LANDMARK_COLORS)
     assert np.all(s.category[:, L:] == 0)
     bld = s.valid[:, L:]

@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from s2d_jax import interface
 from s2d_jax.configs import AERIALVLN_ENV, OPENFLY_ENV, TaskConfig
-from s2d_jax.envs import language, metrics, semantics, tasks
+from s2d_jax.envs import language, metrics, tasks
 from s2d_jax.envs import scene as scene_lib
 from s2d_jax.envs.types import Episode, Scene
 
@@ -86,7 +87,7 @@ def test_route_never_enters_a_box(which, request):
 
 
 def _phrase(scene, s):
-    return f"{semantics.COLORS[scene.color[s]]} {semantics.CATEGORIES[scene.category[s]]}"
+    return f"{interface.COLORS[scene.color[s]]} {interface.CATEGORIES[scene.category[s]]}"
 
 
 @pytest.mark.parametrize("which", ["openfly", "aerial"])

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.envs import semantics
+from s2d_jax import interface
 
 SPECIALS = ("<pad>", "<unk>", "<bos>", "<eos>")
 PAD, UNK, BOS, EOS = 0, 1, 2, 3
@@ -173,7 +173,7 @@ def default_vocabulary() -> Vocabulary:
     """Deterministic vocabulary: specials, punctuation, then every template/semantic/common
     word in alphabetical order (multi-word names such as "clock tower" are several words)."""
     words = set(COMMON_WORDS) | set(_VIEW_WORDS) | {"left", "right"}
-    for name in semantics.CATEGORIES + semantics.COLORS:
+    for name in interface.CATEGORIES + interface.COLORS:
         words.update(tokenize(name))
     for variants in TEMPLATES.values():
         for t in variants:
@@ -204,10 +204,10 @@ def family_table(kinds: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def _semantic_tables(vocab: Vocabulary):
-    cats = [tokenize(c) for c in semantics.CATEGORIES]
+    cats = [tokenize(c) for c in interface.CATEGORIES]
     cat_ids = np.array([[vocab.index[w] for w in c] + [PAD] * (2 - len(c)) for c in cats],
                        np.int32)
-    col_ids = np.array([vocab.index[c] for c in semantics.COLORS], np.int32)
+    col_ids = np.array([vocab.index[c] for c in interface.COLORS], np.int32)
     return cat_ids, cat_ids != PAD, col_ids
 
 
@@ -308,7 +308,7 @@ def describe_view(categories: jnp.ndarray, colors: jnp.ndarray, mask: jnp.ndarra
     order = jnp.argsort(jnp.where(mask, jax.random.uniform(k_order, (s,)), 2.0))
     cat, col, vis = categories[order], colors[order], mask[order]
     d_ids, d_mask = jax.vmap(describe)(cat, col)  # [S, 3]
-    article = jnp.where(col == semantics.COLORS.index("orange"), _AN, _A)
+    article = jnp.where(col == interface.COLORS.index("orange"), _AN, _A)
     first = jnp.arange(s) == 0
     block = jnp.concatenate([jnp.stack([jnp.full((s,), _AND), article], -1), d_ids], -1)
     block_ok = jnp.concatenate([jnp.stack([~first, jnp.ones((s,), bool)], -1), d_mask], -1)

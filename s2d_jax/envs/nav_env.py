@@ -5,7 +5,7 @@ wrappers. The episode (scene, start, goal, instruction) and the traced noise
 knobs enter through ``reset`` and travel in ``state.info`` so that different
 episodes and noise levels batch together.
 
-``state.obs`` is an :class:`~s2d_jax.envs.types.Observation` (what the policy
+``state.obs`` is an :class:`~s2d_jax.interface.Observation` (what the policy
 may read). Privileged quantities — the true pose, the goal, distances — stay in
 ``state.info``; policy code never reads them.
 
@@ -23,7 +23,8 @@ from brax.envs.base import Env, State
 
 from s2d_jax.configs import EnvConfig, NoiseParams
 from s2d_jax.envs import actions, camera, perception, scene, tasks, uav
-from s2d_jax.envs.types import Episode, Observation
+from s2d_jax.envs.types import Episode
+from s2d_jax.interface import Observation
 
 MIN_ALTITUDE = 1.0  # m; a set-point below this is a collision with the ground
 

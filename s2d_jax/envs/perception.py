@@ -3,7 +3,7 @@
 ``detect`` stands in for Oriented R-CNN: it turns the camera's instance buffer
 into up to K_max landmark proposals (b_t^k, v_t^k) of paper §3.1 — a pixel box
 and a semantic descriptor v = one-hot(category) ‖ one-hot(colour) of length
-``semantics.DESC_DIM`` — with per-object misses and label noise (traced
+``interface.DESC_DIM`` — with per-object misses and label noise (traced
 ``NoiseParams.miss_rate`` / ``label_noise``). ``ground`` stands in for the
 frozen grounding model Γ(I, L) of paper §3.2: the category–region pairs of the
 visible objects that the instruction mentions, deterministic and noise-free.
@@ -19,11 +19,12 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from s2d_jax import interface
 from s2d_jax.configs import NoiseParams, PerceptionConfig
-from s2d_jax.envs import semantics
-from s2d_jax.envs.types import Grounding, Proposals, Scene
+from s2d_jax.envs.types import Scene
+from s2d_jax.interface import Grounding, Proposals
 
-NUM_LANDMARK_CATEGORIES = semantics.NUM_CATEGORIES - 1
+NUM_LANDMARK_CATEGORIES = interface.NUM_CATEGORIES - 1
 
 
 def instance_stats(inst: jnp.ndarray, num_objects: int) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -60,8 +61,8 @@ def _top_by_area(eligible: jnp.ndarray, count: jnp.ndarray, k: int):
 
 def descriptor(category: jnp.ndarray, color: jnp.ndarray) -> jnp.ndarray:
     """Semantic descriptor ``[..., DESC_DIM]``: one-hot(category) ‖ one-hot(colour)."""
-    return jnp.concatenate([jax.nn.one_hot(category, semantics.NUM_CATEGORIES),
-                            jax.nn.one_hot(color, semantics.NUM_COLORS)], -1)
+    return jnp.concatenate([jax.nn.one_hot(category, interface.NUM_CATEGORIES),
+                            jax.nn.one_hot(color, interface.NUM_COLORS)], -1)
 
 
 def detect_with_ids(inst: jnp.ndarray, depth: jnp.ndarray, scene: Scene, key: jax.Array,

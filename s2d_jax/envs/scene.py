@@ -25,11 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from s2d_jax import interface
 from s2d_jax.configs import SceneConfig
 from s2d_jax.envs import semantics
 from s2d_jax.envs.types import Scene
 
-NUM_LANDMARK_CATEGORIES = semantics.NUM_CATEGORIES - 1
+NUM_LANDMARK_CATEGORIES = interface.NUM_CATEGORIES - 1
 PAD_CENTER = (-1.0e4, -1.0e4, -1.0e4)  # finite, far from every camera
 
 # Per landmark category (1..12): half-extent of the short side, of the long side
@@ -153,7 +154,7 @@ def generate_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
     b_center = jnp.concatenate([b_xy, b_h[:, None] / 2.0], -1)
     b_half = jnp.concatenate([b_hxy, b_h[:, None] / 2.0], -1)
     b_col = jax.random.randint(k_bcol, (num_b,), semantics.NUM_LANDMARK_COLORS,
-                               semantics.NUM_COLORS)
+                               interface.NUM_COLORS)
     b_valid = ~jax.random.bernoulli(k_empty, cfg.empty_lot_frac, (num_b,))
     # Empty lots become padding rows: zero size, far below the ground.
     b_center = jnp.where(b_valid[:, None], b_center, jnp.asarray(PAD_CENTER))

@@ -1,27 +1,14 @@
-"""Shared semantic vocabulary of the simulated cities.
+"""The simulator's side of the semantic vocabulary (``s2d_jax.interface`` holds the names).
 
-Categories and colours are indices into these tuples everywhere: in scenes,
-detector descriptors, grounding outputs, instructions and prompts.
+Which colours landmarks take and the RGB the renderer paints for every colour id of
+``interface.COLORS``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-# Index 0 is a plain building; 1.. are landmark categories.
-CATEGORIES: tuple[str, ...] = (
-    "building", "fountain", "clock tower", "billboard", "stadium", "water tower",
-    "bridge", "park", "statue", "radio tower", "church", "pagoda", "ferris wheel",
-)
-NUM_CATEGORIES = len(CATEGORIES)
-BUILDING = 0
-
 # The first NUM_LANDMARK_COLORS colours are used by landmarks, the rest by buildings.
-COLORS: tuple[str, ...] = (
-    "red", "green", "blue", "yellow", "white", "black", "orange", "purple",
-    "grey", "beige", "brown",
-)
-NUM_COLORS = len(COLORS)
 NUM_LANDMARK_COLORS = 8
 
 COLOR_RGB = np.array(
@@ -40,6 +27,3 @@ COLOR_RGB = np.array(
     ],
     dtype=np.float32,
 )
-
-# Detector descriptor: category one-hot ‖ colour one-hot.
-DESC_DIM = NUM_CATEGORIES + NUM_COLORS

@@ -1,9 +1,9 @@
-"""Pytrees that cross module boundaries on the simulator side.
+"""Pytrees that cross module boundaries on the simulator side (privileged: the policy
+never sees them; what it sees is ``s2d_jax.interface.Observation``).
 
 All arrays are fixed-shape and padded; a ``valid``/``mask`` field says which
 rows are real (DESIGN.md §1.3). Shapes use S = scene objects (S_max),
-K = detector proposals (K_max), M = grounding outputs (M_max),
-N = instruction tokens, G = sub-goals, R = reference rows, H×W = image.
+N = instruction tokens, G = sub-goals, R = reference rows.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ class Scene:
 
     center [S, 3] box centres (m, world z up); half [S, 3] half-extents;
     category [S] int32 (0 = plain building, 1.. = landmark categories of
-    ``scene.CATEGORIES``); color [S] int32 index into ``scene.COLORS``;
+    ``interface.CATEGORIES``); color [S] int32 index into ``interface.COLORS``;
     valid [S] bool.
     """
 
@@ -51,51 +51,3 @@ class Episode:
     token_mask: jnp.ndarray
     mention_mask: jnp.ndarray
     target: jnp.ndarray
-
-
-@struct.dataclass
-class Proposals:
-    """Simulated detector output for one view (stand-in for Oriented R-CNN).
-
-    box [K, 4] = (u0, v0, u1, v1) pixel bounds, inclusive start / exclusive
-    end; desc [K, d_o] semantic descriptor (category one-hot ‖ colour one-hot,
-    after label noise); valid [K] bool.
-    """
-
-    box: jnp.ndarray
-    desc: jnp.ndarray
-    valid: jnp.ndarray
-
-
-@struct.dataclass
-class Grounding:
-    """Simulated open-vocabulary grounding Γ(I, L) (stand-in for Grounding DINO).
-
-    category [M] int32 landmark category κ; color [M] int32; box [M, 4] as in
-    ``Proposals``; valid [M] bool. Only objects the instruction mentions.
-    """
-
-    category: jnp.ndarray
-    color: jnp.ndarray
-    box: jnp.ndarray
-    valid: jnp.ndarray
-
-
-@struct.dataclass
-class Observation:
-    """What the policy may read (never privileged state).
-
-    rgb [H, W, 3] float32 in [0, 1]; depth [H, W] planar depth in metres
-    (0 = no return); pose_est [4] onboard estimate (x̂, ŷ, ẑ, ψ̂) in the
-    episode frame (start at the origin); proposals, grounding of this view;
-    tokens [N], token_mask [N] the instruction; step [] int32 actions taken.
-    """
-
-    rgb: jnp.ndarray
-    depth: jnp.ndarray
-    pose_est: jnp.ndarray
-    proposals: Proposals
-    grounding: Grounding
-    tokens: jnp.ndarray
-    token_mask: jnp.ndarray
-    step: jnp.ndarray

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from s2d_jax.envs.semantics import CATEGORIES, COLORS
+from s2d_jax.interface import CATEGORIES, COLORS
 from s2d_jax.models.encoders import TransformerLayer, masked_mean, masked_softmax
 from s2d_jax.models.topology import relative_body
 

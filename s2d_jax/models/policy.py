@@ -24,7 +24,7 @@ from flax import struct
 
 from s2d_jax.configs import EnvConfig, ModelConfig, check_model_env
 from s2d_jax.envs import actions
-from s2d_jax.envs.types import Observation
+from s2d_jax.interface import Observation
 from s2d_jax.models import dta as dta_lib
 from s2d_jax.models import loc as loc_lib
 from s2d_jax.models import topology as topo

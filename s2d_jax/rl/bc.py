@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from s2d_jax.envs.types import Observation
+from s2d_jax.interface import Observation
 
 
 def replay_logits(policy, params, obs: Observation, view=None) -> jnp.ndarray:

@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from s2d_jax.envs import actions, tasks
-from s2d_jax.envs.types import Episode, Observation
+from s2d_jax.envs.types import Episode
+from s2d_jax.interface import Observation
 
 
 class Act(NamedTuple):
