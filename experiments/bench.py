@@ -110,11 +110,12 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic"):
 
 
 def bench_policy(cfg, b, steps, repeats, profile: str | None = None):
+    from s2d_jax.envs import spec_from_config
     from s2d_jax.models.policy import make_policy
 
     env = NavEnv(cfg.env)
     state = _batch_states(env, b, jax.random.PRNGKey(3))
-    policy = make_policy(cfg.model, cfg.env)
+    policy = make_policy(cfg.model, spec_from_config(cfg.env))
     params = policy.init(jax.random.PRNGKey(4), jax.tree.map(lambda x: x[0], state.obs))
     carry = jax.jit(jax.vmap(policy.initial_carry, in_axes=(None, 0)))(params, state.obs)
     step = jax.vmap(policy.step, in_axes=(None, 0, 0))

@@ -445,7 +445,8 @@ class TrainConfig:
         _at_least(self, "reward_window log_every eval_every checkpoint_every", 1)
         _one_of(self.semantic_reward, SEMANTIC_REWARDS, "TrainConfig.semantic_reward")
         check_reward_params(self.reward)
-        check_model_env(self.model, self.env)
+        check_model_env(self.model, fov_deg=self.env.camera.fov_deg,
+                        m_max=self.env.perception.m_max)
         for sec in ("bc", "grpo"):
             h = getattr(self, sec).horizon
             _require(h <= self.env.max_steps, f"{sec}.horizon",
@@ -467,13 +468,15 @@ def check_reward_params(p: RewardParams) -> None:
             _require(lo <= v <= hi, f"RewardParams.{name}", f"in [{lo}, {hi}]", v)
 
 
-def check_model_env(c: ModelConfig, env: EnvConfig) -> None:
-    """Rules of ModelConfig that involve the env (checked by TrainConfig and make_policy)."""
-    half_fov = env.camera.fov_deg / 2
+def check_model_env(c: ModelConfig, *, fov_deg: float, m_max: int) -> None:
+    """Rules of ModelConfig that involve the env: its camera's ``fov_deg`` and its
+    grounding capacity ``m_max`` (checked by TrainConfig on the EnvConfig and by
+    ``models.policy.make_policy`` on the env's ``interface.EnvSpec``)."""
+    half_fov = fov_deg / 2
     _require(c.frontier_bearing_deg < half_fov, "ModelConfig.frontier_bearing_deg",
              f"< camera.fov_deg / 2 = {half_fov}", c.frontier_bearing_deg)
     # The structured prompt's fixed layout: BOS, K_r × (6 + 3 M_max), EOS (models/dta.py).
-    need = 2 + c.key_frames * (6 + 3 * env.perception.m_max)
+    need = 2 + c.key_frames * (6 + 3 * m_max)
     _require(c.prompt_len >= need, "ModelConfig.prompt_len",
              f">= {need} (2 + key_frames * (6 + 3 * perception.m_max))", c.prompt_len)
 

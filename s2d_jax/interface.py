@@ -13,6 +13,8 @@ real (DESIGN.md §1.3). Shapes: K = detector proposals (K_max), M = grounding ou
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax.numpy as jnp
 from flax import struct
 
@@ -85,3 +87,26 @@ class Observation:
     tokens: jnp.ndarray
     token_mask: jnp.ndarray
     step: jnp.ndarray
+
+
+# ----------------------------------------------------------------------------- spec
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What a policy is told about the env it acts in (static; hashed into the compile).
+
+    Built by the env side from its configuration (``s2d_jax.envs.spec_from_config``),
+    whose ``__post_init__`` rules it has already passed. The camera fields describe the
+    pinhole camera behind ``Observation.depth``: φ (paper Eq. spatial_encode) and the
+    topology graph's free-space test read them.
+    """
+
+    num_actions: int  # A: the action preset's table, the width of the policy's logits
+    image_height: int  # H of Observation.rgb / depth
+    image_width: int  # W
+    fov_deg: float  # horizontal field of view
+    pitch_deg: float  # camera pitch, positive looks down
+    d_sens: float  # m, sensing distance: depth 0 or >= d_sens is no return
+    k_max: int  # K: detector proposals per view (rows of Observation.proposals)
+    m_max: int  # M: grounding outputs per view (rows of Observation.grounding)

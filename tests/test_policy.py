@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 
 from s2d_jax.configs import CameraConfig, EnvConfig, ModelConfig, PerceptionConfig
+from s2d_jax.envs import spec_from_config
 from s2d_jax.interface import DESC_DIM, Grounding, Observation, Proposals
 from s2d_jax.models import policy as P
 
 ENV = EnvConfig(camera=CameraConfig(width=16, height=16),
                 perception=PerceptionConfig(k_max=3, m_max=2))
+SPEC = spec_from_config(ENV)
 MC = ModelConfig(d_h=16, num_heads=2, history=3, max_nodes=32, stagnation_window=3,
                  decoder_layers=1, lm_dim=16, cnn_width=4, vocab_size=64, prompt_len=28)
 T, K, M, N = 100, 3, 2, 10
@@ -71,7 +73,7 @@ def _at(tree, *ts):
 
 @pytest.fixture(scope="module")
 def base():
-    policy = P.make_policy(MC, ENV)
+    policy = P.make_policy(MC, SPEC)
     obs = make_obs_seq()
     # an RBG key compiles the initialisers much faster than threefry on CPU
     params = _jit(policy.init)(jax.random.key(0, impl="rbg"), _first(obs))
@@ -121,7 +123,7 @@ def test_ablation_loc_changes_only_the_loc_cue(base):
     # at t = 5 and differ at t = 20; the carry it produces is the full policy's.
     policy, params, obs, (_, carries, logits_full, aux_full), _ = base
     assert not bool(aux_full["loc_active"][5]) and bool(aux_full["loc_active"][20])
-    off = P.make_policy(dataclasses.replace(MC, loc=False), ENV)
+    off = P.make_policy(dataclasses.replace(MC, loc=False), SPEC)
     step = _jit(P.policy_step_batched, static_argnums=0)
     carry, logits, aux = step(off, params, _at(carries, 4, 19), _at(obs, 5, 20))
     assert not np.asarray(aux["loc_active"]).any()
@@ -193,7 +195,7 @@ def test_agent_records_the_carry_before_its_step(base):
 
 def test_batched_bfloat16_step(base):
     _, params, obs, (carry0, _, logits_f32, _), _ = base
-    bf16 = P.make_policy(dataclasses.replace(MC, compute_dtype="bfloat16"), ENV)
+    bf16 = P.make_policy(dataclasses.replace(MC, compute_dtype="bfloat16"), SPEC)
     pair = jax.tree_util.tree_map(lambda a, b: jnp.stack([a[0], b[0]]), obs, make_obs_seq(1))
 
     @_jit
@@ -214,7 +216,7 @@ def test_batched_bfloat16_step(base):
     ("frontier_bearing_deg", 50.0), ("key_frames", 5)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
-        P.make_policy(dataclasses.replace(MC, **{field: value}), ENV)
+        P.make_policy(dataclasses.replace(MC, **{field: value}), SPEC)
 
 
 def test_param_count(base):

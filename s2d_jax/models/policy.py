@@ -10,6 +10,9 @@ Node embeddings: a visited node gets W_node h_t (rewritten on every visit); a fr
 opened at step t gets W_node h_t + b_j, a learned bias of its primitive j (forward,
 left, right). Nodes opened this step enter the GCN with a zero embedding (their geometry
 and flags are still seen) and receive their embedding right after h_t.
+
+The policy knows the env only through its static ``interface.EnvSpec`` (action count,
+camera, perception capacities) and reads only ``interface.Observation``s.
 """
 
 from __future__ import annotations
@@ -22,9 +25,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from s2d_jax.configs import EnvConfig, ModelConfig, check_model_env
-from s2d_jax.envs import actions
-from s2d_jax.interface import Observation
+from s2d_jax.configs import ModelConfig, check_model_env
+from s2d_jax.interface import EnvSpec, Observation
 from s2d_jax.models import dta as dta_lib
 from s2d_jax.models import loc as loc_lib
 from s2d_jax.models import topology as topo
@@ -51,24 +53,23 @@ class S2DNet(nn.Module):
     """All learned parts of the policy; methods ``encode_instruction`` and ``step``."""
 
     model_cfg: ModelConfig
-    env_cfg: EnvConfig
+    spec: EnvSpec
 
     def setup(self):
-        c, cam = self.model_cfg, self.env_cfg.camera
+        c, spec = self.model_cfg, self.spec
         dt = DTYPES[c.compute_dtype]
         self.vision = VisionEncoder(c.d_h, c.cnn_width, dtype=dt)
         self.text = TextEncoder(c.vocab_size, c.d_h, c.num_heads, c.text_layers, dtype=dt)
         self.grounding = GroundingModule(c.d_h, c.semantic_enhancement, dtype=dt)
-        self.topology = topo.TopologyFusion(c.d_h, c.num_heads, cam.d_sens, dtype=dt)
+        self.topology = topo.TopologyFusion(c.d_h, c.num_heads, spec.d_sens, dtype=dt)
         self.node_proj = nn.Dense(c.d_h, use_bias=False, dtype=dt)
         self.frontier_bias = self.param("frontier_bias", nn.initializers.normal(0.1),
                                         (3, c.d_h))
         self.dta = dta_lib.DTAModule(c.d_h, c.key_frames, c.prompt_len, c.lm_dim, c.lm_layers,
-                                     c.num_heads, cam.d_sens, c.dta, c.sparse_grounding,
+                                     c.num_heads, spec.d_sens, c.dta, c.sparse_grounding,
                                      dtype=dt)
-        self.loc = loc_lib.LocModule(c.d_h, cam.d_sens, c.loc_eps, c.loc, dtype=dt)
-        self.decoder = Decoder(actions.num_actions(self.env_cfg.preset), c.num_heads,
-                               c.decoder_layers, dtype=dt)
+        self.loc = loc_lib.LocModule(c.d_h, spec.d_sens, c.loc_eps, c.loc, dtype=dt)
+        self.decoder = Decoder(spec.num_actions, c.num_heads, c.decoder_layers, dtype=dt)
 
     def encode_instruction(self, tokens, mask):
         """tokens [N], mask [N] -> (H_tok [N, d], ē [d])."""
@@ -82,16 +83,16 @@ class S2DNet(nn.Module):
             f_base = self.vision(obs.rgb)
         k = obs.proposals.box.shape[0]
         with jax.named_scope("spatial_encoding"):
-            phi, phi_ok = view_geometry(self.env_cfg, obs) if view is None else view
+            phi, phi_ok = view_geometry(self.spec, obs) if view is None else view
         with jax.named_scope("grounding"):
             f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
                                         obs.proposals.valid.astype(bool))
         with jax.named_scope("graph_update"):
-            cam = self.env_cfg.camera
+            spec = self.spec
             graph, f_idx, f_new = topo.update_graph(
                 carry.graph, obs.pose_est, obs.depth, spacing=c.node_spacing,
-                bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=cam.fov_deg,
-                pitch_deg=cam.pitch_deg, d_sens=cam.d_sens)
+                bearings=topo.frontier_bearings(c.frontier_bearing_deg), fov_deg=spec.fov_deg,
+                pitch_deg=spec.pitch_deg, d_sens=spec.d_sens)
         with jax.named_scope("topology"):
             h_t = self.topology(f_hat, graph, obs.pose_est)
             node_e = self.node_proj(h_t)
@@ -122,14 +123,13 @@ class S2DNet(nn.Module):
         return self.step(carry, obs)
 
 
-def view_geometry(env_cfg: EnvConfig, obs: Observation):
+def view_geometry(spec: EnvSpec, obs: Observation):
     """φ of this view's boxes, proposals then grounding outputs: (p [K+M, 5], valid [K+M]).
 
     Parameter-free (boxes and depth only), so a replay can take it from the rollout's
     ``aux["phi"], aux["phi_ok"]`` instead of recomputing the per-view depth sort."""
-    cam = env_cfg.camera
     boxes = jnp.concatenate([obs.proposals.box, obs.grounding.box]).astype(jnp.float32)
-    return spatial_encoding_batch(boxes, obs.depth, cam.fov_deg, cam.d_sens, cam.pitch_deg)
+    return spatial_encoding_batch(boxes, obs.depth, spec.fov_deg, spec.d_sens, spec.pitch_deg)
 
 
 def empty_carry(c: ModelConfig, obs: Observation, instr_tok, instr_emb) -> PolicyCarry:
@@ -147,26 +147,28 @@ class S2DPolicy:
     """Static configuration only; params and carry flow through the arguments."""
 
     model_cfg: ModelConfig
-    env_cfg: EnvConfig
+    spec: EnvSpec
 
     @property
     def net(self) -> S2DNet:
-        return S2DNet(self.model_cfg, self.env_cfg)
+        return S2DNet(self.model_cfg, self.spec)
 
     @property
     def num_actions(self) -> int:
-        return actions.num_actions(self.env_cfg.preset)
+        return self.spec.num_actions
 
     def _check_obs(self, obs: Observation) -> None:
-        cam = self.env_cfg.camera
-        if obs.rgb.shape != (cam.height, cam.width, 3):
-            raise ValueError(f"Observation.rgb has shape {obs.rgb.shape}; EnvConfig.camera "
-                             f"says {(cam.height, cam.width, 3)} (pass one unbatched obs)")
-        m = obs.grounding.category.shape[0]
-        need = dta_lib.prompt_length(self.model_cfg.key_frames, m)
-        if self.model_cfg.prompt_len < need:
-            raise ValueError(f"ModelConfig.prompt_len={self.model_cfg.prompt_len} is too short "
-                             f"for M={m} grounding outputs; need >= {need}")
+        """The observation has the spec's shapes (then ``check_model_env``'s prompt rule,
+        run on the spec by ``make_policy``, holds for its M grounding rows too)."""
+        s = self.spec
+        want = {"rgb": ((s.image_height, s.image_width, 3), obs.rgb.shape),
+                "proposals.box": ((s.k_max, 4), obs.proposals.box.shape),
+                "grounding.box": ((s.m_max, 4), obs.grounding.box.shape)}
+        for name, (shape, got) in want.items():
+            if got != shape:
+                raise ValueError(f"Observation.{name} has shape {got}; the EnvSpec says "
+                                 f"{shape} (pass one unbatched obs of the env the policy "
+                                 "was made for)")
 
     def init(self, key: jax.Array, obs: Observation):
         """Parameters (a pytree of float32 arrays) from one unbatched observation."""
@@ -188,9 +190,10 @@ class S2DPolicy:
         return self.net.apply({"params": params}, carry, obs, view, method=S2DNet.step)
 
 
-def make_policy(model_cfg: ModelConfig, env_cfg: EnvConfig) -> S2DPolicy:
-    check_model_env(model_cfg, env_cfg)  # the rules that tie the model to the env
-    return S2DPolicy(model_cfg, env_cfg)
+def make_policy(model_cfg: ModelConfig, spec: EnvSpec) -> S2DPolicy:
+    """The S2D policy for an env of ``spec`` (the simulator builds it: ``spec_from_config``)."""
+    check_model_env(model_cfg, fov_deg=spec.fov_deg, m_max=spec.m_max)  # model-env rules
+    return S2DPolicy(model_cfg, spec)
 
 
 def policy_step_batched(policy: S2DPolicy, params, carry: PolicyCarry, obs: Observation):

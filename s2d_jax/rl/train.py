@@ -31,7 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from s2d_jax.configs import NoiseParams, TrainConfig
 from s2d_jax.envs import metrics as env_metrics
-from s2d_jax.envs import tasks
+from s2d_jax.envs import spec_from_config, tasks
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import bc, clip, grpo, rewards, rollout
@@ -105,7 +105,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     """Build the trainer's pure functions for ``config`` (see module docstring)."""
     env = NavEnv(config.env)
     env_cfg = config.env
-    policy = make_policy(config.model, env_cfg)
+    policy = make_policy(config.model, spec_from_config(env_cfg))
     horizon = env_cfg.max_steps
     g_cfg, b_cfg = config.grpo, config.bc
     bc_horizon = b_cfg.horizon or horizon
