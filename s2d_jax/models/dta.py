@@ -4,7 +4,8 @@
 * h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: uniform mean instead of α);
 * I_t = TopK(α, min(K_r, |B_t|)); the cached grounding tuples Z_τ of those frames are
   serialised by ``build_prompt`` (its own structured vocabulary below) and
-  m_t = LMEnc(p^rag).
+  m_t = LMEnc(p^rag): a small transformer over the prompt tokens, pooled and projected to
+  d_h (``encoders.TextEncoder`` with ``out_dim=d_h``, module name ``lmenc``).
 
 The grounding model is deterministic, so Γ(I_τ, L) and φ(b, D_τ) are evaluated when
 frame τ is observed and cached in the history buffer (``push_history``); applying them to
@@ -25,7 +26,7 @@ import numpy as np
 from flax import struct
 
 from s2d_jax.interface import CATEGORIES, COLORS
-from s2d_jax.models.encoders import TransformerLayer, masked_mean, masked_softmax
+from s2d_jax.models.encoders import TextEncoder, masked_softmax
 from s2d_jax.models.topology import relative_body
 
 # ----------------------------------------------------------------------------- prompt vocabulary
@@ -190,28 +191,6 @@ def prompt_to_text(prompt_tokens) -> str:
     return json.dumps(frames)
 
 
-class LMEnc(nn.Module):
-    """Small transformer encoder over the prompt tokens -> pooled m_t [d_h]."""
-
-    d_h: int
-    dim: int
-    num_heads: int
-    layers: int = 1
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, tokens: jax.Array) -> jax.Array:
-        mask = tokens != PAD
-        x = nn.Embed(VOCAB_SIZE, self.dim, dtype=self.dtype,
-                     embedding_init=nn.initializers.normal(0.02))(tokens)
-        x = x + self.param("pos", nn.initializers.normal(0.02),
-                           (tokens.shape[0], self.dim)).astype(self.dtype)
-        for _ in range(self.layers):
-            x = TransformerLayer(self.num_heads, dtype=self.dtype)(x, mask)
-        x = nn.LayerNorm(dtype=self.dtype)(x)
-        return nn.Dense(self.d_h, dtype=self.dtype)(masked_mean(x, mask))
-
-
 class DTAModule(nn.Module):
     """h_t [d], ē [d], history -> (h̃ [d], m_t [d], α [H], key idx [K_r], key valid, prompt)."""
 
@@ -241,8 +220,9 @@ class DTAModule(nn.Module):
         idx, valid = select_key_frames(alpha, buf.valid, self.key_frames)
         prompt = build_prompt(buf, idx, valid, pose, t, self.d_sens, self.prompt_len)
         if self.sparse_grounding or self.is_initializing():
-            m_t = LMEnc(self.d_h, self.lm_dim, self.num_heads, self.lm_layers, dtype=dt,
-                        name="lmenc")(prompt) * jnp.any(valid).astype(dt)
+            lmenc = TextEncoder(VOCAB_SIZE, self.lm_dim, self.num_heads, self.lm_layers,
+                                out_dim=self.d_h, dtype=dt, name="lmenc")
+            m_t = lmenc(prompt, prompt != PAD)[1] * jnp.any(valid).astype(dt)
         if not self.sparse_grounding:
             m_t = jnp.zeros((self.d_h,), dt)
         return h_tilde, m_t, alpha, idx, valid, prompt

@@ -23,7 +23,7 @@ from flax import struct
 
 from s2d_jax.configs import ClipConfig, EnvConfig
 from s2d_jax.envs import camera, language, tasks
-from s2d_jax.models.encoders import DTYPES
+from s2d_jax.models.encoders import DTYPES, TextEncoder
 
 
 def _l2n(x: jnp.ndarray) -> jnp.ndarray:
@@ -56,42 +56,20 @@ class ImageEncoder(nn.Module):
         return _l2n(nn.Dense(self.embed_dim, name="proj")(x))
 
 
-def _sinusoid(n: int, d: int) -> jnp.ndarray:
-    pos = np.arange(n)[:, None]
-    freq = np.exp(-np.log(10000.0) * (np.arange(0, d, 2) / d))[None, :]
-    pe = np.zeros((n, d), np.float32)
-    pe[:, 0::2], pe[:, 1::2] = np.sin(pos * freq), np.cos(pos * freq)
-    return jnp.asarray(pe)
+TEXT_HEADS = 4  # attention heads of ψ_T
 
 
-class TextEncoder(nn.Module):
-    """ψ_T: token embedding + 1 self-attention block + masked mean, [N], [N] -> [E].
+def text_encoder(vocab_size: int, embed_dim: int, width: int) -> TextEncoder:
+    """ψ_T: token embedding + sinusoid positions + 1 self-attention block, masked mean,
+    LN, projection to [E] (L2-normalised by :func:`encode_text`).
 
-    The attention layer binds colour words to the category word they qualify
-    (a bag of words could not tell "red fountain, blue stadium" from its swap).
+    The attention layer binds colour words to the category word they qualify (a bag of
+    words could not tell "red fountain, blue stadium" from its swap). Token embeddings
+    have unit variance, the scale of the sinusoid positions.
     """
-
-    vocab_size: int
-    embed_dim: int
-    width: int = 64
-    heads: int = 4
-
-    @nn.compact
-    def __call__(self, tokens, mask):
-        n = tokens.shape[-1]
-        # unit-variance token embeddings, on the scale of the sinusoidal positions
-        embed = nn.Embed(self.vocab_size, self.width, embedding_init=nn.initializers.normal(1.0),
-                         name="embed")
-        x = embed(tokens) + _sinusoid(n, self.width)
-        att_mask = nn.make_attention_mask(mask, mask)  # [..., 1, N, N]
-        h = nn.LayerNorm(name="ln0")(x)
-        x = x + nn.MultiHeadDotProductAttention(self.heads, name="attn")(h, h, mask=att_mask)
-        h = nn.LayerNorm(name="ln1")(x)
-        x = x + nn.Dense(self.width, name="mlp_out")(
-            nn.gelu(nn.Dense(2 * self.width, name="mlp_in")(h)))
-        m = mask.astype(x.dtype)[..., None]
-        pooled = jnp.sum(x * m, axis=-2) / jnp.maximum(jnp.sum(m, axis=-2), 1.0)
-        return _l2n(nn.Dense(self.embed_dim, name="proj")(nn.LayerNorm(name="ln2")(pooled)))
+    return TextEncoder(vocab_size, width, TEXT_HEADS, layers=1, out_dim=embed_dim,
+                       embed_std=1.0, positions="sinusoid", norm_pooled=True,
+                       clip_names=True)
 
 
 @struct.dataclass
@@ -108,7 +86,7 @@ class ClipParams:
 
 def _modules(params: ClipParams, dtype: str = "float32") -> tuple[ImageEncoder, TextEncoder]:
     return (ImageEncoder(params.embed_dim, params.image_width, DTYPES[dtype]),
-            TextEncoder(params.vocab_size, params.embed_dim, params.text_width))
+            text_encoder(params.vocab_size, params.embed_dim, params.text_width))
 
 
 def init_clip(key, cfg: ClipConfig, vocab_size: int, image_hw: tuple[int, int],
@@ -117,9 +95,9 @@ def init_clip(key, cfg: ClipConfig, vocab_size: int, image_hw: tuple[int, int],
     for name in ("d_embed", "image_width", "text_width"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"ClipConfig.{name}={getattr(cfg, name)} must be positive")
-    if cfg.text_width % TextEncoder.heads:
+    if cfg.text_width % TEXT_HEADS:
         raise ValueError(f"ClipConfig.text_width={cfg.text_width} must be a multiple of "
-                         f"the {TextEncoder.heads} attention heads")
+                         f"the {TEXT_HEADS} attention heads")
     if vocab_size < 2:
         raise ValueError(f"vocab_size must be >= 2, got {vocab_size}")
     shell = ClipParams(None, None, cfg.d_embed, vocab_size, cfg.image_width, cfg.text_width)
@@ -144,7 +122,7 @@ def encode_image(params: ClipParams, rgb, compute_dtype: str = "float32") -> jnp
 def encode_text(params: ClipParams, tokens, mask) -> jnp.ndarray:
     """ψ_T(L): tokens [N] int32, mask [N] bool -> L2-normalised [E]."""
     chex.assert_rank([tokens, mask], 1)
-    return _modules(params)[1].apply(params.text, tokens, mask)
+    return _l2n(_modules(params)[1].apply(params.text, tokens, mask)[1])
 
 
 def clip_loss(params: ClipParams, images, tokens, masks, temperature):
