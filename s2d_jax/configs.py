@@ -390,9 +390,10 @@ class GRPOConfig:
     # step at once from the carry recorded at rollout time (history and graph from π_old;
     # the gradient flows through the current step only). See rl/bc.py, stored_logits.
     replay: str = "recurrent"
+    eval_every: int = 5  # iterations between quick val_unseen evaluations (and the last one)
 
     def __post_init__(self):
-        _at_least(self, "iterations episodes_per_iter epochs minibatches", 1)
+        _at_least(self, "iterations episodes_per_iter epochs minibatches eval_every", 1)
         # A group of one has zero advantage (A = (R − μ) / (σ + ε) = 0): nothing to learn.
         _at_least(self, "group_size", 2)
         _require(self.episodes_per_iter % self.minibatches == 0, "GRPOConfig.episodes_per_iter",
@@ -432,7 +433,8 @@ class TrainConfig:
     reward: RewardParams = field(default_factory=RewardParams)
     reward_window: int = 8  # w: revisit window and deviation-counter cap
     log_every: int = 10  # BC steps between log records (GRPO logs every iteration)
-    eval_every: int = 100  # BC steps between quick val_unseen evaluations (GRPO: every 5 iters)
+    # BC steps between quick val_unseen evaluations, on logged steps (GRPO: grpo.eval_every)
+    eval_every: int = 100
     checkpoint_every: int = 50  # BC steps (GRPO: iterations) between checkpoints
     # How r_sem is paid (paper Eq. r_sem; see rl/rewards.py): "delta" pays the change
     # λ_s (cos_{t+1} − cos_t), so its episode sum telescopes to λ_s (cos_T − cos_1) and

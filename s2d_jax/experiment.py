@@ -315,7 +315,7 @@ def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
         state, m = trainer.grpo_step(state, jax.random.fold_in(key, i))
         done = i + 1
         m = jax.device_get(m)
-        if done % 5 == 0 or done == total:
+        if done % config.grpo.eval_every == 0 or done == total:
             m["eval/sr"] = quick_eval(state.params)["sr"]
         logger.log("grpo", done, m)
         bar.set_postfix(_postfix(m, ("train/return", "grpo/kl", "eval/sr")))

@@ -163,6 +163,7 @@ BAD_VALUES = [
     ("grpo.max_grad_norm", 0.0, "GRPOConfig.max_grad_norm"),
     ("grpo.horizon", 101, "grpo.horizon"),
     ("grpo.replay", "parallel", "GRPOConfig.replay"),
+    ("grpo.eval_every", 0, "GRPOConfig.eval_every"),
     ("eval.episodes", 0, "EvalConfig.episodes"),
     ("eval.splits", "val_unseen,nosuch", "EvalConfig.splits"),
     ("eval.splits", "test,test", "EvalConfig.splits"),
