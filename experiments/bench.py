@@ -177,18 +177,20 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
             return rollout.unroll(trainer.env, agent, state0, key, t).transitions.action
         out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
                                                                repeats=repeats)
+    knobs = trainer.grpo_knobs  # traced arguments of the GRPO step: reward weights, ε_c, β
     if "grpo" in which:
-        best = _chained(trainer.grpo_step, trainer.grpo_init(params, clip_params, key), key,
-                        repeats)
+        best = _chained(lambda st, k: trainer.grpo_step(st, k, knobs),
+                        trainer.grpo_init(params, clip_params, key), key, repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
         if profile:  # grpo_step donates its state: a fresh copy for each traced call
             from experiments.profile import profile_breakdown
             profile_breakdown("grpo", trainer.grpo_step,
-                              lambda: (trainer.grpo_init(params, clip_params, key), key), profile)
+                              lambda: (trainer.grpo_init(params, clip_params, key), key, knobs),
+                              profile)
     if "unfused" in which:
         def unfused(st, k):  # PyTorch-style: one jitted call per time step, then the update
-            return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k), k)
+            return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k, knobs), k, knobs)
         best = _chained(unfused, trainer.grpo_init(params, clip_params, key), key, repeats)
         out["unfused_agent_steps_per_s"] = agent_steps / best
         out["unfused_iteration_s"] = best

@@ -10,7 +10,9 @@ run's GRPO keys (so the variants differ only in what the overrides change) and e
 the greedy policy and the BC policy on the same episodes. It prints one JSON line a
 variant and writes them all with ``--json``: the evaluation per split and the GRPO
 stage's means of ``train/episode_len``, ``train/sr``, ``train/stop_in_goal``,
-``reward/<term>`` and ``train/return`` (all iterations, and the last five).
+``reward/<term>`` and ``train/return`` (all iterations, and the last five). Variants that
+change only traced knobs (``reward.*``, ``grpo.clip_eps``, ``grpo.beta``) share one
+compiled trainer.
 """
 
 from __future__ import annotations
@@ -60,9 +62,14 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    out = {}
+    from s2d_jax.rl.train import make_train, static_config
+
+    out, trainers = {}, {}
     for name, cfg in configs.items():
-        out[name] = run_variant(args.run_dir, saved, cfg, splits, args.episodes)
+        key = static_config(cfg)
+        if key not in trainers:
+            trainers[key] = make_train(cfg)
+        out[name] = run_variant(args.run_dir, saved, cfg, splits, args.episodes, trainers[key])
         print(name, json.dumps(out[name]), flush=True)
     if args.json:
         with open(args.json, "w") as f:
@@ -70,7 +77,9 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
+def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
+    """GRPO from the run's BC checkpoint under ``cfg`` with ``trainer`` (built for a config
+    of the same ``static_config``), then the evaluation."""
     import jax
     import numpy as np
 
@@ -79,11 +88,10 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
     from s2d_jax.experiment import stage_keys
     from s2d_jax.rl import clip
     from s2d_jax.rl.checkpoint import Checkpointer
-    from s2d_jax.rl.train import make_train
+    from s2d_jax.rl.grpo_step import grpo_knobs
 
     # The main job's keys: the same GRPO and evaluation streams.
     _, k_init, k_bc, k_grpo, k_eval = stage_keys(cfg.seed)
-    trainer = make_train(cfg)
     params0 = trainer.init_params(k_init)
     bc_state, _ = Checkpointer(os.path.join(run_dir, "ckpt", "bc"), saved_json).restore(
         trainer.bc_init(params0, k_bc))
@@ -93,9 +101,10 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes) -> dict:
     clip_params, _ = Checkpointer(os.path.join(run_dir, "ckpt", "clip"), saved_json).restore(
         like)
     state = trainer.grpo_init(bc_state.params, clip_params, k_grpo)
+    knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c and β (traced)
     t0, hist = time.time(), []
     for i in range(cfg.grpo.iterations):
-        state, m = trainer.grpo_step(state, jax.random.fold_in(k_grpo, i))
+        state, m = trainer.grpo_step(state, jax.random.fold_in(k_grpo, i), knobs)
         hist.append({k: float(v) for k, v in jax.device_get(m).items()})
     rec = {"grpo_s": round(time.time() - t0, 1), "eval": {}, "bc_eval": {}}
     for split in splits:

@@ -2,11 +2,18 @@
 
 Two kinds of configuration (DESIGN.md §1.2):
 
-* static structure (shapes, table choices, ablation switches) lives in frozen
-  dataclasses that are hashable and closed over by ``jax.jit``;
-* continuous knobs (noise levels, reward weights, clip ε, β) live in
-  ``flax.struct`` pytrees (``NoiseParams``, ``RewardParams``) whose leaves are
-  traced, so a sweep over them is a ``vmap`` rather than a recompile.
+* static structure (shapes, counts, table choices, ablation switches, learning rates and
+  their schedules, GRPO's γ and ε_A) lives in frozen dataclasses that are hashable and
+  closed over by ``jax.jit``: a new value compiles new programs;
+* continuous knobs are traced pytree leaves, so a sweep over them is a ``vmap`` rather
+  than a recompile: ``NoiseParams`` (an argument of the evaluation and reset functions)
+  and ``RewardParams`` with ``GRPOConfig.clip_eps`` and ``GRPOConfig.beta``, which the
+  trainer passes to its compiled GRPO step as ``rl.grpo_step.GRPOKnobs`` (the config
+  holds their default values). ``rl.train.static_config`` names, for the trainer, the
+  fields its programs are built from.
+
+The run's seed, cadences and evaluation section are read by the Python loop only
+(``s2d_jax.experiment``); no compiled step sees them.
 
 Presets are looked up by name with :func:`preset`; overrides are applied with
 :func:`apply_overrides`, which names the offending key on bad input.
@@ -307,7 +314,9 @@ class ModelConfig:
 
 @struct.dataclass
 class RewardParams:
-    """Weights and thresholds of the composite reward (paper §3.4).
+    """Weights and thresholds of the composite reward (paper §3.4), traced: the compiled
+    GRPO step takes them as an argument (``GRPOKnobs.reward``), so a new value reuses it.
+    The window w (``TrainConfig.reward_window``) and the semantic term's form are static.
 
     The goal term's radius ε_g is the env's success radius (``EnvConfig.success_radius``),
     as the paper defines it, so it has no field of its own here.
@@ -354,7 +363,10 @@ class BCConfig:
     lr: float = 1e-3
     dagger_beta: float = 0.0  # prob. of executing the policy's action instead of the expert's
     horizon: int = 0  # rollout length for BC (0: env.max_steps); expert episodes end earlier
-    schedule_steps: int = 0  # length of the learning-rate schedule (0: steps)
+    # Length of the learning-rate schedule in updates (0: steps). A run may stop before its
+    # schedule ends: it then takes the first ``steps`` updates of the longer schedule, at
+    # the rates the full-length run would use (the smoke preset below).
+    schedule_steps: int = 0
     # How the loss re-evaluates the policy on the expert's trajectory: "recurrent" replays it
     # through its carry from the first frame (T sequential steps, the gradient through the
     # whole history); "stored" lets the policy run beside the expert in the rollout (its own
@@ -373,6 +385,9 @@ class BCConfig:
 
 @dataclass(frozen=True)
 class GRPOConfig:
+    """GRPO (paper §3.4). Every field is static except ``clip_eps`` and ``beta``: they are
+    the defaults of the step's traced ``GRPOKnobs`` (with ``TrainConfig.reward``)."""
+
     iterations: int = 20
     episodes_per_iter: int = 8  # G
     group_size: int = 8  # M
@@ -518,7 +533,8 @@ _PRESETS: dict[str, TrainConfig] = {
         log_every=50, eval_every=250, checkpoint_every=500,
     ),
     # Tiny end-to-end configuration for the tests (compiles in about a minute on CPU).
-    # The LR schedule length is fixed so that runs with more BC steps reuse the program.
+    # Its 4 BC steps are the first 4 updates of a 200-step schedule (still warming up, from
+    # lr/10), the schedule tests/test_train.py runs in full with the same trainer.
     "smoke": TrainConfig(
         env=EnvConfig(camera=CameraConfig(width=16, height=16), max_steps=30),
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),

@@ -30,7 +30,8 @@ from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
 from s2d_jax.rl import clip, rollout
 from s2d_jax.rl.checkpoint import Checkpointer
-from s2d_jax.rl.train import make_train
+from s2d_jax.rl.grpo_step import grpo_knobs
+from s2d_jax.rl.train import make_train, static_config
 
 STAGES = ("clip", "bc", "grpo", "eval")
 BASELINES = rollout.BASELINE_NAMES + ("bc",)
@@ -149,9 +150,12 @@ def stage_keys(seed: int) -> tuple:
 
 
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
-        progress: bool = True, precompile: bool | None = None) -> dict:
+        progress: bool = True, precompile: bool | None = None, trainer=None) -> dict:
     """Run the requested stages in ``run_dir``; returns the results dict.
 
+    ``trainer``: a :func:`make_train` result to reuse (its compiled steps), built for a
+    configuration with the same ``static_config`` (it may differ in seed, cadences,
+    evaluation and the traced GRPO knobs); default: a new one for ``config``.
     With ``precompile`` the BC step, the GRPO step and the evaluation rollouts compile in a
     background thread while earlier stages run (see ``Precompiler``); results are the same.
     ``None`` means on for an accelerator and off on a CPU backend, where the compiler and
@@ -162,6 +166,9 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {unknown}; expected a subset of {STAGES}")
+    if trainer is not None and static_config(trainer.config) != static_config(config):
+        raise ValueError("run: the trainer was built for another configuration (its "
+                         "static_config differs)")
     os.makedirs(run_dir, exist_ok=True)
     ckpt_root = os.path.join(run_dir, "ckpt")
     if not resume and os.path.isdir(ckpt_root) and os.listdir(ckpt_root):
@@ -173,7 +180,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     cfg_json = json.loads(json.dumps(cfg_json, default=float))
     logger = RunLogger(run_dir, resume)
     k_clip, k_init, k_bc, k_grpo, k_eval = stage_keys(config.seed)
-    trainer = make_train(config)  # cached: a resumed run in this process reuses its steps
+    trainer = make_train(config) if trainer is None else trainer
     env_cfg = config.env
     ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
     val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
@@ -196,6 +203,7 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
                      val_small, keys) -> None:
     """Queue, in the order the stages need them, the steps the run will call."""
     k_bc, k_grpo, k_eval = keys
+    knobs = grpo_knobs(config)
     unfinished = lambda s, total: s in stages and (ckpts[s].latest_step() or 0) < total
     bc_left, grpo_left = unfinished("bc", config.bc.steps), unfinished("grpo",
                                                                        config.grpo.iterations)
@@ -207,7 +215,7 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
     if grpo_left:
         pre.submit("grpo", trainer.grpo_step,
                    lambda: (trainer.grpo_init(params0, clip_like, k_grpo),
-                            jax.random.fold_in(k_grpo, 0)))
+                            jax.random.fold_in(k_grpo, 0), knobs))
     if "eval" in stages and config.eval.splits:
         split = config.eval.splits[0]
 
@@ -308,11 +316,12 @@ def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
     """GRPO iterations; ``state.step`` counts optimiser updates, iterations = step / (E·mb)."""
     per = _updates_per_iter(config)
     total = config.grpo.iterations
+    knobs = grpo_knobs(config)  # the configured reward weights, ε_c, β: traced arguments
     start = int(state.step) // per if ckpt.latest_step() is not None else 0
     bar = tqdm(total=total, initial=start, desc="grpo", disable=not progress,
                dynamic_ncols=True)
     for i in range(start, total):
-        state, m = trainer.grpo_step(state, jax.random.fold_in(key, i))
+        state, m = trainer.grpo_step(state, jax.random.fold_in(key, i), knobs)
         done = i + 1
         m = jax.device_get(m)
         if done % config.grpo.eval_every == 0 or done == total:

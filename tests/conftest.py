@@ -2,7 +2,8 @@
 
 The cache lets the subprocess tests (sharding, the main job's CLI) and modules
 that build identical programs reuse compiled executables instead of compiling
-them again on a 2-core machine.
+them again on a 2-core machine. Within the session, modules share one smoke-preset
+trainer (``smoke_trainer``), its compiled steps included.
 """
 
 import os
@@ -11,6 +12,7 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 CACHE_DIR = os.environ.setdefault(
     "S2D_TEST_COMPILE_CACHE", os.path.join(tempfile.gettempdir(), "s2d_jax_test_xla_cache"))
@@ -40,3 +42,23 @@ def pytest_unconfigure(config):
     proc = getattr(config, "_sharded_step", None)
     if proc is not None and proc.poll() is None:
         proc.kill()
+
+
+# The smoke preset with one evaluation split: the configuration of tests/test_main_job.py and
+# tests/test_train.py. One trainer for the session, so both modules run the same compiled
+# steps (compiling the BC or GRPO step takes about a minute on 2 cores).
+SMOKE_OVERRIDES = {"eval.splits": "val_unseen"}
+
+
+@pytest.fixture(scope="session")
+def smoke_config():
+    from s2d_jax.configs import apply_overrides, preset
+
+    return apply_overrides(preset("smoke"), SMOKE_OVERRIDES)
+
+
+@pytest.fixture(scope="session")
+def smoke_trainer(smoke_config):
+    from s2d_jax.rl.train import make_train
+
+    return make_train(smoke_config)

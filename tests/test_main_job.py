@@ -12,7 +12,8 @@ from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.envs import tasks
 from s2d_jax.experiment import BASELINES, run
 
-# The smoke preset as it is (the trainer tests compile the same programs), one eval split.
+# The smoke preset as it is, one eval split: the session's trainer (conftest.py), whose
+# compiled steps the trainer tests reuse.
 SMOKE = {"eval.splits": "val_unseen"}
 
 
@@ -50,12 +51,12 @@ def config():
 
 
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory, config):
+def full_run(tmp_path_factory, config, smoke_trainer):
     run_dir = str(tmp_path_factory.mktemp("full"))
     # Background compilation on (its default is off on a CPU backend): the BC and GRPO steps
-    # and the evaluation rollouts compile in a thread; the resumed run below compiles them
-    # in the main thread, and both must end with the same results.
-    results = run(config, run_dir, progress=False, precompile=True)
+    # and the evaluation rollouts compile in a thread; the resumed run below calls them
+    # from the main thread, and both must end with the same results.
+    results = run(config, run_dir, progress=False, precompile=True, trainer=smoke_trainer)
     return run_dir, results
 
 
@@ -117,7 +118,7 @@ def test_smoke_results_are_what_the_configuration_implies(full_run, config):
         assert stop["ne"] == pytest.approx(float(d0.mean()), abs=2e-3), (stop, d0)
 
 
-def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
+def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config, smoke_trainer):
     """A run stopped after BC: its directory holds what the full run had written by then
     (config, the CLIP and BC checkpoints, their metrics lines). Resuming must end with the
     same results.json as the uninterrupted run."""
@@ -131,9 +132,12 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config):
         early = [line for line in f if json.loads(line)["stage"] in ("clip", "bc")]
     (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
-        run(config, str(run_dir), progress=False)
-    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False)
+        run(config, str(run_dir), progress=False, trainer=smoke_trainer)
+    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False,
+                  trainer=smoke_trainer)
     assert resumed == results
+    # the same compiled steps served both runs: none was traced twice
+    assert smoke_trainer.traces["bc_step"] == smoke_trainer.traces["grpo_step"] == 1
     with open(run_dir / "metrics.jsonl") as f:
         stages = [json.loads(line)["stage"] for line in f]
     assert stages.count("grpo") == config.grpo.iterations  # GRPO replayed once, BC not at all

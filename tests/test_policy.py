@@ -13,6 +13,7 @@ from s2d_jax.configs import CameraConfig, EnvConfig, ModelConfig, PerceptionConf
 from s2d_jax.envs.semantics import DESC_DIM
 from s2d_jax.envs.types import Grounding, Observation, Proposals
 from s2d_jax.models import policy as P
+from s2d_jax.rl.tracing import count_compiles
 
 ENV = EnvConfig(camera=CameraConfig(width=16, height=16),
                 perception=PerceptionConfig(k_max=3, m_max=2))
@@ -102,8 +103,9 @@ def test_carry_keeps_shapes_and_dtypes_over_100_steps(base):
 def test_step_compiles_once(base):
     _, params, _, first, rollout = base
     other = make_obs_seq(seed=1)  # new values, same shapes: no retrace, no recompile
-    logits = rollout(params, other)[2]
-    assert rollout._cache_size() == 1  # assert_max_traces(n=1) raised otherwise
+    with count_compiles() as compiles:  # assert_max_traces(n=1) raises on a retrace
+        logits = rollout(params, other)[2]
+    assert not compiles, compiles  # nor a compilation
     assert float(jnp.abs(logits - first[2]).max()) > 1e-4
 
 

@@ -24,7 +24,7 @@ def test_sharded_bc_and_grpo_steps_match_single_device(request):
     # The batch axis is split over the mesh: each of the 4 devices holds 2 of 8 episodes.
     assert res["num_shards"] == 4 and res["shard_shapes"] == [[2, 4]]
     # The state starts replicated over the mesh, as the step returns it: one compilation.
-    assert res["bc_step_compiles"] == 1, res
+    assert res["bc_step_compiles"] == 1 and res["bc_step_traces"] == 1, res
     assert abs(res["loss_single"] - res["loss_sharded"]) < 1e-4 * max(1.0, res["loss_single"])
     assert res["max_param_diff"] < 1e-4 * max(1.0, res["param_scale"]), res
     # GRPO: the same rollout (return, reward terms), the same gradient and the same update.
@@ -39,4 +39,4 @@ def test_sharded_bc_and_grpo_steps_match_single_device(request):
     assert one["train/grad_norm"] > 0.0 and res["grpo_skipped"] == [0, 0], res
     assert res["grpo_update_norm"] > 0.0
     assert res["grpo_update_diff_norm"] < 1e-2 * res["grpo_update_norm"], res
-    assert res["grpo_step_compiles"] == 1, res
+    assert res["grpo_step_compiles"] == 1 and res["grpo_step_traces"] == 1, res

@@ -1,4 +1,5 @@
-"""Trainer: compiled once, learns, skips non-finite updates, checkpoints round-trip."""
+"""Trainer: compiled once, learns, skips non-finite updates, checkpoints round-trip; seeds
+and reward weights are arguments of the compiled steps (vmap over them, no retrace)."""
 
 import dataclasses
 
@@ -11,21 +12,26 @@ import pytest
 from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.envs import language, tasks
 from s2d_jax.envs.metrics import summarize
-from s2d_jax.rl import clip
+from s2d_jax.rl import batch_env, clip
 from s2d_jax.rl.checkpoint import Checkpointer
-from s2d_jax.rl.train import TrainState, guarded_update, make_optimizer, make_train
+from s2d_jax.rl.grpo_step import grpo_knobs
+from s2d_jax.rl.tracing import count_compiles
+from s2d_jax.rl.train import make_train
+from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
 
 # The smoke preset (16×16 views, d_h 32, BC batch 8 over a 24-step horizon, GRPO 2 groups × 2
-# trajectories), the configuration of tests/test_main_job.py: make_train keeps one trainer
-# per configuration per process, so these tests reuse the steps the main-job run compiled.
+# trajectories), the configuration of tests/test_main_job.py: both modules use the session's
+# trainer (conftest.py), so these tests reuse the steps the main-job run compiled.
 CFG = apply_overrides(preset("smoke"), {"eval.splits": "val_unseen"})
 BC_STEPS = 200  # more than the preset's: the tests drive bc_step themselves
 N_EVAL = 48  # evaluated in chunks of eval.episodes (the compiled batch size)
+KNOBS = grpo_knobs(CFG)  # the configured reward weights, ε_c and β: the GRPO step's argument
 
 
 @pytest.fixture(scope="module")
-def trainer():
-    return make_train(CFG)
+def trainer(smoke_trainer):
+    assert smoke_trainer.config == CFG
+    return smoke_trainer
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +62,7 @@ def bc_run(trainer):
 
 def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     params0, state, losses = bc_run
-    assert int(trainer.bc_step._cache_size()) == 1, "bc_step recompiled"
+    assert trainer.traces["bc_step"] == 1, "bc_step retraced"
     assert losses[-1] < 0.6 * losses[0], losses
     key = jax.random.PRNGKey(3)
     n = CFG.eval.episodes
@@ -70,15 +76,15 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     # P(>= 5 of 48) at p = 0.01 is about 1e-4. The cloned policy must reach 5 of 48 and at
     # least 3x the random policy on the same episodes.
     assert bc["sr"] >= max(3 * rand["sr"], 100 * 5 / N_EVAL), (bc, rand)
-    assert int(trainer.evaluate_rollout._cache_size()) == 1
+    assert trainer.traces["evaluate_rollout"] == 1
 
 
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     _, bc_state, _ = bc_run
     state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
     for i in range(2):
-        state, m = trainer.grpo_step(state, jax.random.PRNGKey(10 + i))
-    assert int(trainer.grpo_step._cache_size()) == 1, "grpo_step recompiled"
+        state, m = trainer.grpo_step(state, jax.random.PRNGKey(10 + i), KNOBS)
+    assert trainer.traces["grpo_step"] == 1, "grpo_step retraced"
     m = jax.device_get(m)
     for k in ("reward/progress", "reward/goal", "reward/semantic", "reward/path",
               "grpo/kl", "grpo/clip_frac", "train/return", "train/loss"):
@@ -106,8 +112,9 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
 
 @pytest.fixture(scope="module")
 def fused_collect(trainer):
-    """The fused GRPO rollout, jitted once for the module."""
-    return jax.jit(trainer.grpo_collect)
+    """The fused GRPO rollout, jitted once for the module, at the configured knobs."""
+    collect = jax.jit(trainer.grpo_collect)
+    return lambda state, key: collect(state, key, KNOBS)
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +128,8 @@ def grpo_batch(trainer, bc_run, clip_params, fused_collect):
 def _objective_at(trainer, state, params, roll, key):
     """J of one recorded batch at ``params`` (π_old = the rollout's policy): the objective
     grpo_update reports is computed before its (single, E = mb = 1) update."""
-    return float(trainer.grpo_update(state.replace(params=params), roll, key)[1]["grpo/objective"])
+    return float(trainer.grpo_update(state.replace(params=params), roll, key,
+                                     KNOBS)[1]["grpo/objective"])
 
 
 def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
@@ -132,7 +140,7 @@ def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
     state0, key, roll = grpo_batch
     state, objs = state0, []
     for _ in range(10):
-        state, m = trainer.grpo_update(state, roll, key)
+        state, m = trainer.grpo_update(state, roll, key, KNOBS)
         objs.append(float(m["grpo/objective"]))
     assert int(state.skipped) == 0
     # At θ = π_old = π_ref: ρ = 1 and KL = 0, so J = mean_i A_i, and the advantages of each
@@ -185,20 +193,23 @@ def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_pa
                                                                           replay="stored")))
     state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(21)
-    chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.grpo_step, state, key),
-                                                  jax.eval_shape(trainer.grpo_step, state, key))
+    chex.assert_trees_all_equal_shapes_and_dtypes(
+        jax.eval_shape(stored.grpo_step, state, key, KNOBS),
+        jax.eval_shape(trainer.grpo_step, state, key, KNOBS))
     t = CFG.grpo.horizon
     b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
-    roll_s = jax.eval_shape(stored.grpo_collect, state, key)
-    roll_r = jax.eval_shape(trainer.grpo_collect, state, key)
+    roll_s = jax.eval_shape(stored.grpo_collect, state, key, KNOBS)
+    roll_r = jax.eval_shape(trainer.grpo_collect, state, key, KNOBS)
     assert "carry" in roll_s.transitions.aux and "carry" not in roll_r.transitions.aux
     obs1 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype),
                         roll_s.transitions.obs)
     carry1 = jax.eval_shape(trainer.policy.initial_carry, state.params, obs1)
     per_step = jax.tree.map(lambda x: jax.ShapeDtypeStruct((t, b) + x.shape, x.dtype), carry1)
     chex.assert_trees_all_equal_shapes_and_dtypes(roll_s.transitions.aux["carry"], per_step)
-    lengths_s = _scan_lengths(jax.make_jaxpr(stored.grpo_update)(state, roll_s, key).jaxpr)
-    lengths_r = _scan_lengths(jax.make_jaxpr(trainer.grpo_update)(state, roll_r, key).jaxpr)
+    lengths_s = _scan_lengths(jax.make_jaxpr(stored.grpo_update)(state, roll_s, key,
+                                                                 KNOBS).jaxpr)
+    lengths_r = _scan_lengths(jax.make_jaxpr(trainer.grpo_update)(state, roll_r, key,
+                                                                  KNOBS).jaxpr)
     assert t not in lengths_s and lengths_r.count(t) == 2, (lengths_s, lengths_r)
 
 
@@ -233,7 +244,7 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fu
     key = jax.random.PRNGKey(38)
     fused_roll = fused_collect(state, key)
     fused = jax.device_get(fused_roll.transitions)
-    loop = jax.device_get(trainer.grpo_collect_loop(state, key).transitions)
+    loop = jax.device_get(trainer.grpo_collect_loop(state, key, KNOBS).transitions)
     t = CFG.grpo.horizon or CFG.env.max_steps
     b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
     assert loop.action.shape == fused.action.shape == (t, b)
@@ -244,7 +255,8 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fu
     for name, v in fused.extras.items():
         np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
     # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
-    goal = np.asarray(fused_roll.final_state.info["episode"].goal, np.float64)  # [B, 3]
+    goal = np.asarray(batch_env.outcome(fused_roll.final_state).episodes.goal,
+                      np.float64)  # [B, 3]
     d_start = np.linalg.norm(np.asarray(fused_roll.start_pose)[:, :3] - goal, axis=-1)
     d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
     np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
@@ -307,9 +319,11 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
     # A restored state drives the compiled step without a recompile (resume must not pay
     # for compiling again): restored leaves are placed like the step's own outputs.
     restored = ck.restore(like)[0]
-    for i in range(2):
-        restored, _ = trainer.bc_step(restored, jax.random.PRNGKey(20 + i))
-    assert int(trainer.bc_step._cache_size()) == 1, "bc_step recompiled after a restore"
+    with count_compiles() as compiles:
+        for i in range(2):
+            restored, _ = trainer.bc_step(restored, jax.random.PRNGKey(20 + i))
+    assert compiles["jit(bc_step)"] == 0, "bc_step recompiled after a restore"
+    assert trainer.traces["bc_step"] == 1, "bc_step retraced after a restore"
     other = Checkpointer(str(tmp_path / "bc"), {"preset": "other"})
     with pytest.raises(ValueError, match="written by another configuration: key 'preset'"):
         other.restore(like)
@@ -337,7 +351,7 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
         s0 = trainer.reset_batch(jax.random.split(key)[0], eps, nz)
         s1 = jax.vmap(trainer.env.step)(s0, jnp.ones((n,), jnp.int32))
         return (trainer.evaluate(p, eps, key, nz), s0.obs.rgb, s0.obs.proposals,
-                s1.obs.pose_est, s1.info["collisions"])
+                s1.obs.pose_est, batch_env.outcome(s1).collisions)
 
     # One compiled sweep over (parameter set, noise level) pairs.
     out, rgb, props, pose_est, coll = jax.device_get(jax.jit(jax.vmap(sweep_row))(stacked, noise))
@@ -397,19 +411,20 @@ def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, f
     state, _, _ = grpo_batch
     key = jax.random.PRNGKey(38)  # the batch with a STOP inside the radius (see above)
     roll = fused_collect(state, key)
-    _, m = trainer.grpo_update(state, roll, key)
+    _, m = trainer.grpo_update(state, roll, key, KNOBS)
     roll, m = jax.device_get((roll, m))
     # By hand: the position after the last action taken, its 3-D distance to the goal.
     t, pose = roll.num_steps, np.asarray(roll.transitions.pose)  # [T, B, 4]
     start = np.asarray(roll.start_pose)
     final = np.where((t > 0)[:, None], pose[np.maximum(t - 1, 0), np.arange(len(t)), :3],
                      start[:, :3])
-    goal = np.asarray(roll.final_state.info["episode"].goal)
+    end = batch_env.outcome(roll.final_state)
+    goal = np.asarray(end.episodes.goal)
     ne = np.linalg.norm(final - goal, axis=-1)
     sr = 100.0 * np.mean(ne < CFG.env.success_radius)
     assert sr > 0.0  # not vacuous: at least one of the 4 trajectories ends in the radius
     assert float(m["train/sr"]) == pytest.approx(sr, abs=1e-4)
-    stopped = np.asarray(roll.final_state.info["stopped"])
+    stopped = np.asarray(end.stopped)
     sig = 100.0 * np.mean(stopped & (ne <= CFG.env.success_radius))
     assert float(m["train/stop_in_goal"]) == pytest.approx(sig, abs=1e-4)
     # The evaluation's per-episode metrics of the same positions give the same SR.
@@ -419,3 +434,4 @@ def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, f
     per = jax.vmap(lambda p, n, g: episode_metrics(p, n, g, protocol="openfly"))(
         positions(roll), roll.num_steps, goal)
     assert 100.0 * float(np.mean(per["success"])) == pytest.approx(sr, abs=1e-4)
+

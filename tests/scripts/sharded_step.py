@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh  # noqa: E402
 
 from s2d_jax.configs import apply_overrides, preset  # noqa: E402
+from s2d_jax.rl.tracing import count_compiles  # noqa: E402
 from s2d_jax.rl.train import make_train  # noqa: E402
 
 
@@ -32,10 +33,11 @@ def main():
     params = single.init_params(jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(1)
     s1, m1 = single.bc_step(single.bc_init(params, key), key)
-    s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
-    # A second call on the step's own output must reuse the first compilation. It gets a
-    # copy: the step donates its state, and s4 is compared with s1 below.
-    jax.block_until_ready(sharded.bc_step(jax.tree.map(jax.numpy.copy, s4), key))
+    with count_compiles() as compiles:
+        s4, m4 = sharded.bc_step(sharded.bc_init(params, key), key)
+        # A second call on the step's own output must reuse the first compilation. It gets
+        # a copy: the step donates its state, and s4 is compared with s1 below.
+        jax.block_until_ready(sharded.bc_step(jax.tree.map(jax.numpy.copy, s4), key))
     # The rollout batch really is split over the mesh: 2 of the 8 episodes per device.
     episodes = jax.jit(lambda k: sharded_episodes(sharded, cfg, k))(key)
     shards = {tuple(s.data.shape) for s in episodes.addressable_shards}
@@ -46,7 +48,8 @@ def main():
            "loss_sharded": float(m4["bc/loss"]), "max_param_diff": max(diffs),
            "param_scale": scale, "shard_shapes": sorted(shards),
            "num_shards": len(episodes.addressable_shards),
-           "bc_step_compiles": int(sharded.bc_step._cache_size())}
+           "bc_step_compiles": compiles["jit(bc_step)"],
+           "bc_step_traces": sharded.traces["bc_step"]}
     out.update(grpo_comparison(cfg, single, sharded, s1.params))
     print(json.dumps(out))
 
@@ -62,10 +65,12 @@ def grpo_comparison(cfg, single, sharded, params):
                                  language.default_vocabulary().size, (cam.height, cam.width),
                                  cfg.env.task.max_tokens)
     key, key_init = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
-    g1, n1 = single.grpo_step(single.grpo_init(params, clip_params, key_init), key)
-    g4, n4 = sharded.grpo_step(sharded.grpo_init(params, clip_params, key_init), key)
-    # again on the step's own output: no second compilation
-    jax.block_until_ready(sharded.grpo_step(jax.tree.map(jax.numpy.copy, g4), key))
+    knobs = single.grpo_knobs
+    g1, n1 = single.grpo_step(single.grpo_init(params, clip_params, key_init), key, knobs)
+    with count_compiles() as compiles:
+        g4, n4 = sharded.grpo_step(sharded.grpo_init(params, clip_params, key_init), key, knobs)
+        # again on the step's own output: no second compilation
+        jax.block_until_ready(sharded.grpo_step(jax.tree.map(jax.numpy.copy, g4), key, knobs))
     theta0 = [np.asarray(a, np.float64) for a in jax.tree.leaves(params)]
     d1 = [np.asarray(a, np.float64) - b for a, b in zip(jax.tree.leaves(g1.params), theta0)]
     d4 = [np.asarray(a, np.float64) - b for a, b in zip(jax.tree.leaves(g4.params), theta0)]
@@ -77,7 +82,8 @@ def grpo_comparison(cfg, single, sharded, params):
             "grpo_update_norm": norm(d1),
             "grpo_update_diff_norm": norm([a - b for a, b in zip(d1, d4)]),
             "grpo_skipped": [int(g1.skipped), int(g4.skipped)],
-            "grpo_step_compiles": int(sharded.grpo_step._cache_size())}
+            "grpo_step_compiles": compiles["jit(grpo_step)"],
+            "grpo_step_traces": sharded.traces["grpo_step"]}
 
 
 def sharded_episodes(trainer, cfg, key):

@@ -1,0 +1,80 @@
+"""Evaluation rollouts scored with the benchmark protocol.
+
+:func:`make_score` is the one success test that evaluation and GRPO's ``train/sr``
+share; :func:`make_evaluation` builds the greedy-policy and baseline evaluations, pure
+functions of (parameters, episodes, key, noise), so a sweep over parameter sets, seeds or
+traced noise levels is a ``vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from s2d_jax.configs import EnvConfig, NoiseParams
+from s2d_jax.envs import metrics as env_metrics
+from s2d_jax.rl import batch_env, rollout
+
+
+def make_score(env_cfg: EnvConfig) -> Callable:
+    """``score(roll, episodes [B], with_reference=True) -> {name: [B]}``: per-episode
+    protocol metrics of a rollout (nDTW/SDTW need the reference path)."""
+
+    def score(roll: rollout.Rollout, episodes, with_reference: bool = True) -> dict:
+        ref = (episodes.reference, episodes.reference_len) if with_reference else ()
+        fn = lambda p, n, gl, *r: env_metrics.episode_metrics(
+            p, n, gl, *r, protocol=env_cfg.protocol, success_radius=env_cfg.success_radius)
+        return jax.vmap(fn)(rollout.positions(roll), roll.num_steps, episodes.goal, *ref)
+
+    return score
+
+
+class Evaluation(NamedTuple):
+    """Evaluation functions (shapes: B episodes, T = env.max_steps)."""
+
+    evaluate: Callable  # (params, episodes, key, noise=None) -> {name: [B]}
+    evaluate_rollout: Callable  # (params, episodes, key) -> ({name: [B]}, Rollout [T, B])
+    evaluate_baselines: Callable  # (episodes, key, noise=None) -> {baseline: {name: [B]}}
+    evaluate_agent: Callable  # (agent, episodes, key, noise=None) -> {name: [B]}
+
+
+def make_evaluation(env, policy, reset_batch: Callable, env_cfg: EnvConfig) -> Evaluation:
+    """Greedy S2D policy and scripted baselines over ``env_cfg.max_steps`` steps."""
+    score = make_score(env_cfg)
+    horizon = env_cfg.max_steps
+
+    def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None):
+        """(per-episode benchmark metrics ``{name: [B]}``, the rollout) of ``agent``."""
+        key_reset, key_roll = jax.random.split(key)
+        state0 = reset_batch(key_reset, episodes, noise)
+        roll = rollout.unroll(env, agent, state0, key_roll, horizon)
+        end = batch_env.outcome(roll.final_state)
+        per = dict(score(roll, episodes), steps=roll.num_steps.astype(jnp.float32),
+                   collisions=end.collisions.astype(jnp.float32))
+        return per, roll
+
+    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):
+        """Per-episode benchmark metrics ``{name: [B]}`` of ``agent`` on ``episodes``."""
+        return rollout_agent(agent, episodes, key, noise)[0]
+
+    def evaluate_baselines(episodes, key, noise: NoiseParams | None = None):
+        """Per-episode metrics of every baseline in ``rollout.BASELINE_NAMES`` (one rollout)."""
+        nb, n = len(rollout.BASELINE_NAMES), episodes.start_pose.shape[0]
+        tiled = jax.tree.map(lambda x: jnp.concatenate([x] * nb), episodes)
+        kinds = jnp.repeat(jnp.arange(nb, dtype=jnp.int32), n)
+        per = evaluate_agent(rollout.baseline_agent(kinds, env_cfg.preset), tiled, key, noise)
+        return {name: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], per)
+                for i, name in enumerate(rollout.BASELINE_NAMES)}
+
+    def evaluate(params, episodes, key, noise: NoiseParams | None = None):
+        """Greedy S2D policy; vmap over ``params``, ``key`` or ``noise`` for sweeps."""
+        return evaluate_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
+                              noise)
+
+    def evaluate_rollout(params, episodes, key):
+        """``evaluate`` plus the greedy rollout itself (paths, frames, policy internals)."""
+        return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key)
+
+    return Evaluation(evaluate, evaluate_rollout, evaluate_baselines, evaluate_agent)
