@@ -87,19 +87,18 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
     from s2d_jax.envs.metrics import summarize
     from s2d_jax.experiment import stage_keys
     from s2d_jax.rl import clip
-    from s2d_jax.rl.checkpoint import Checkpointer
+    from s2d_jax.rl.checkpoint import stage_checkpointer
     from s2d_jax.rl.grpo_step import grpo_knobs
 
     # The main job's keys: the same GRPO and evaluation streams.
     _, k_init, k_bc, k_grpo, k_eval = stage_keys(cfg.seed)
     params0 = trainer.init_params(k_init)
-    bc_state, _ = Checkpointer(os.path.join(run_dir, "ckpt", "bc"), saved_json).restore(
+    bc_state, _ = stage_checkpointer(run_dir, "bc", saved_json).restore(
         trainer.bc_init(params0, k_bc))
     cam = cfg.env.camera
     like = clip.init_clip(jax.random.PRNGKey(0), cfg.clip, language.default_vocabulary().size,
                           (cam.height, cam.width), cfg.env.task.max_tokens)
-    clip_params, _ = Checkpointer(os.path.join(run_dir, "ckpt", "clip"), saved_json).restore(
-        like)
+    clip_params, _ = stage_checkpointer(run_dir, "clip", saved_json).restore(like)
     state = trainer.grpo_init(bc_state.params, clip_params, k_grpo)
     knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c and β (traced)
     t0, hist = time.time(), []

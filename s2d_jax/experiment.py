@@ -8,7 +8,9 @@ same ``results.json`` (same seed, same machine).
 
 Run-directory layout: ``config.json``, ``metrics.jsonl``, ``tb/`` (TensorBoard
 events), ``ckpt/<stage>/`` (orbax), ``results.json``, ``results.md``,
-``plots/*.png``.
+``plots/*.png``. Every stage's checkpoints follow one layout, ``ckpt/<stage>/<n>/`` after
+``n`` finished iterations (``s2d_jax.rl.checkpoint``), and one loop drives both training
+stages (``s2d_jax.rl.loop.train_loop``).
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from s2d_jax.envs import language, tasks
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
 from s2d_jax.rl import clip, rollout
-from s2d_jax.rl.checkpoint import Checkpointer
+from s2d_jax.rl.checkpoint import restore_latest, stage_checkpointer
 from s2d_jax.rl.grpo_step import grpo_knobs
+from s2d_jax.rl.loop import cadence, train_loop
 from s2d_jax.rl.train import make_train, static_config
 
 STAGES = ("clip", "bc", "grpo", "eval")
@@ -85,31 +88,6 @@ class RunLogger:
 
     def close(self):
         self.tb.close()
-
-
-def _postfix(m: dict, keys: tuple[str, ...]) -> dict:
-    return {k.split("/")[-1]: f"{float(m[k]):.3g}" for k in keys if k in m}
-
-
-def _loop(stage, step_fn, state, stage_key, total, ckpt: Checkpointer, logger: RunLogger,
-          config: TrainConfig, show: tuple[str, ...], eval_fn=None, progress=True):
-    """Thin Python loop: jitted steps, logs, periodic evaluation and checkpoints."""
-    start = int(state.step) if ckpt.latest_step() is not None else 0
-    bar = tqdm(total=total, initial=start, desc=stage, disable=not progress, dynamic_ncols=True)
-    for i in range(start, total):
-        state, m = step_fn(state, jax.random.fold_in(stage_key, i))
-        done = i + 1
-        if done % config.log_every == 0 or done == total:
-            m = jax.device_get(m)
-            if eval_fn is not None and (done % config.eval_every == 0 or done == total):
-                m.update(eval_fn(state))
-            logger.log(stage, done, m)
-            bar.set_postfix(_postfix(m, show))
-        if done % config.checkpoint_every == 0 or done == total:
-            ckpt.save(done, state)
-        bar.update(1)
-    bar.close()
-    return state
 
 
 class Precompiler:
@@ -182,7 +160,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     k_clip, k_init, k_bc, k_grpo, k_eval = stage_keys(config.seed)
     trainer = make_train(config) if trainer is None else trainer
     env_cfg = config.env
-    ckpts = {s: Checkpointer(os.path.join(ckpt_root, s), cfg_json) for s in STAGES[:3]}
+    ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:3]}
     val_small = tasks.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
     cam = env_cfg.camera
     clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
@@ -262,29 +240,31 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
         clip_params = clip_like
     lap("clip")
 
+    def train_stage(stage, step_fn, like, key, total, show):
+        """Restore the stage's latest checkpoint (its later metrics are replayed) and run
+        the iterations left."""
+        state, start = restore_latest(ckpts[stage], like)
+        if start:
+            logger.truncate(stage, start)
+        if stage not in stages:
+            return state
+        pre.wait(stage)
+        return train_loop(stage, step_fn, state, key, start, total, ckpts[stage], logger,
+                          cadence(config, stage), show,
+                          eval_fn=lambda s: {"eval/sr": quick_eval(s.params)["sr"]},
+                          progress=progress)
+
     # ---- stage 1: behaviour cloning
-    bc_state = trainer.bc_init(params0, k_bc)
-    if ckpts["bc"].latest_step() is not None:
-        bc_state, _ = ckpts["bc"].restore(bc_state)
-        logger.truncate("bc", int(bc_state.step))
-    if "bc" in stages:
-        pre.wait("bc")
-        bc_state = _loop("bc", trainer.bc_step, bc_state, k_bc, config.bc.steps, ckpts["bc"],
-                         logger, config, ("bc/loss", "bc/accuracy", "eval/sr"),
-                         eval_fn=lambda s: {"eval/sr": quick_eval(s.params)["sr"]},
-                         progress=progress)
+    bc_state = train_stage("bc", trainer.bc_step, trainer.bc_init(params0, k_bc), k_bc,
+                           config.bc.steps, ("bc/loss", "bc/accuracy", "eval/sr"))
     bc_params = bc_state.params
     lap("bc")
 
-    # ---- stage 2: GRPO
-    grpo_state = trainer.grpo_init(bc_params, clip_params, k_grpo)
-    if ckpts["grpo"].latest_step() is not None:
-        grpo_state, _ = ckpts["grpo"].restore(grpo_state)
-        logger.truncate("grpo", int(grpo_state.step) // _updates_per_iter(config))
-    if "grpo" in stages:
-        pre.wait("grpo")
-        grpo_state = _grpo_loop(trainer, grpo_state, k_grpo, ckpts["grpo"], logger, config,
-                                quick_eval, progress)
+    # ---- stage 2: GRPO (the configured knobs: traced arguments of the compiled step)
+    knobs = grpo_knobs(config)
+    grpo_state = train_stage("grpo", lambda s, k: trainer.grpo_step(s, k, knobs),
+                             trainer.grpo_init(bc_params, clip_params, k_grpo), k_grpo,
+                             config.grpo.iterations, ("train/return", "grpo/kl", "eval/sr"))
     params = grpo_state.params
     lap("grpo")
 
@@ -306,33 +286,6 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     for c in ckpts.values():
         c.close()
     return results
-
-
-def _updates_per_iter(config: TrainConfig) -> int:
-    return config.grpo.epochs * config.grpo.minibatches
-
-
-def _grpo_loop(trainer, state, key, ckpt, logger, config, quick_eval, progress):
-    """GRPO iterations; ``state.step`` counts optimiser updates, iterations = step / (E·mb)."""
-    per = _updates_per_iter(config)
-    total = config.grpo.iterations
-    knobs = grpo_knobs(config)  # the configured reward weights, ε_c, β: traced arguments
-    start = int(state.step) // per if ckpt.latest_step() is not None else 0
-    bar = tqdm(total=total, initial=start, desc="grpo", disable=not progress,
-               dynamic_ncols=True)
-    for i in range(start, total):
-        state, m = trainer.grpo_step(state, jax.random.fold_in(key, i), knobs)
-        done = i + 1
-        m = jax.device_get(m)
-        if done % config.grpo.eval_every == 0 or done == total:
-            m["eval/sr"] = quick_eval(state.params)["sr"]
-        logger.log("grpo", done, m)
-        bar.set_postfix(_postfix(m, ("train/return", "grpo/kl", "eval/sr")))
-        if done % config.checkpoint_every == 0 or done == total:
-            ckpt.save(done, state)
-        bar.update(1)
-    bar.close()
-    return state
 
 
 def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True) -> dict:

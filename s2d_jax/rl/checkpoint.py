@@ -1,5 +1,11 @@
 """Orbax checkpoints of training state (params, optimiser state, RNG, counters).
 
+One layout for every stage: ``<run_dir>/ckpt/<stage>/<n>/`` (:func:`stage_checkpointer`),
+where ``n`` counts the stage's finished loop iterations (CLIP steps, BC steps, GRPO
+iterations; not optimiser updates, of which a GRPO iteration takes E × minibatches), and
+each holds ``state`` (the stage's pytree) and ``meta`` (the configuration's JSON and any
+extra record). A resumed loop restarts at iteration ``n`` (:func:`restore_latest`).
+
 Each stage writes into its own directory with a ``CheckpointManager``; writes
 are atomic (orbax finalises a step directory only when it is complete), so a
 run killed at any moment resumes from its last finished checkpoint. Every
@@ -60,6 +66,20 @@ class Checkpointer:
 
     def close(self) -> None:
         self._mngr.close()
+
+
+def stage_checkpointer(run_dir: str, stage: str, config_json: dict) -> Checkpointer:
+    """The checkpoints of ``stage`` in the run directory ``run_dir`` (module docstring)."""
+    return Checkpointer(os.path.join(run_dir, "ckpt", stage), config_json)
+
+
+def restore_latest(ckpt: Checkpointer, like: Any) -> tuple[Any, int]:
+    """(state, n): the latest checkpoint and the iterations it had finished, or (like, 0)
+    when there is none."""
+    step = ckpt.latest_step()
+    if step is None:
+        return like, 0
+    return ckpt.restore(like, step)[0], int(step)
 
 
 def _place_like(restored, like):
