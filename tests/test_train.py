@@ -435,3 +435,73 @@ def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, f
         positions(roll), roll.num_steps, goal)
     assert 100.0 * float(np.mean(per["success"])) == pytest.approx(sr, abs=1e-4)
 
+
+# Each reward weight and the term of the composite reward it scales (paper Eq. r_t).
+WEIGHTED_TERMS = {"lam_p": "progress", "lam_g": "goal", "lam_s": "semantic",
+                  "lam_r": "revisit", "lam_c": "deviation"}
+
+
+def test_reward_weights_are_arguments_of_the_compiled_grpo_step(trainer, grpo_batch):
+    """New reward weights reuse the compiled GRPO step (no retrace, no compilation), and a
+    zero weight removes exactly its own term from the logged reward: the rollout (π_old,
+    the same key) is the same, every other term stays as it was."""
+    state0, _, _ = grpo_batch
+    key = jax.random.PRNGKey(38)  # the batch with a STOP inside the radius (see above)
+
+    def run(knobs):  # the step donates its state: a fresh copy each time
+        return jax.device_get(trainer.grpo_step(jax.tree.map(jnp.copy, state0), key, knobs)[1])
+
+    base = run(KNOBS)
+    terms = tuple(WEIGHTED_TERMS.values())
+    for term in terms:  # not vacuous: every term pays something in this batch
+        assert base[f"reward/{term}"] != 0.0, (term, base)
+    with count_compiles() as compiles:
+        for weight, term in WEIGHTED_TERMS.items():
+            m = run(grpo_knobs(CFG, reward=CFG.reward.replace(**{weight: 0.0})))
+            assert m[f"reward/{term}"] == 0.0, (weight, m)
+            for other in terms:
+                if other != term:
+                    np.testing.assert_allclose(m[f"reward/{other}"], base[f"reward/{other}"],
+                                               rtol=1e-6, err_msg=f"{weight}: {other}")
+            cut = base[f"reward/{term}"]
+            np.testing.assert_allclose(m["reward/total"], base["reward/total"] - cut,
+                                       rtol=1e-5, atol=1e-6, err_msg=weight)
+            if term in ("revisit", "deviation"):  # r_path = r_rev + r_dev
+                np.testing.assert_allclose(m["reward/path"], base["reward/path"] - cut,
+                                           rtol=1e-5, atol=1e-6, err_msg=weight)
+    assert compiles["jit(grpo_step)"] == 0, "new reward weights compiled the GRPO step again"
+    assert trainer.traces["grpo_step"] == 1, "new reward weights retraced the GRPO step"
+
+
+def _update_norms(new_a, new_b, old):
+    """(‖Δθ_a − Δθ_b‖, ‖Δθ_b‖) over all parameters, Δθ = new − old, in float64."""
+    leaves = lambda t: [np.asarray(x, np.float64) for x in jax.tree.leaves(t)]
+    da = [a - o for a, o in zip(leaves(new_a), leaves(old))]
+    db = [b - o for b, o in zip(leaves(new_b), leaves(old))]
+    norm = lambda xs: float(np.sqrt(sum(np.sum(x * x) for x in xs)))
+    return norm([a - b for a, b in zip(da, db)]), norm(db)
+
+
+def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, bc_run, grpo_batch):
+    """A sweep over seeds is a ``jax.vmap`` of the step over its key: two keys at once give
+    what the two keys give one by one (BC and GRPO): the same metrics and the same update.
+    The update is compared by its norm, as tests/test_sharding.py does: some leaves (the
+    attention key biases: softmax ignores a shift shared by every key) get gradients of
+    pure rounding, which Adam scales to a step of about the learning rate, so their
+    entries follow the float order of the batched matmuls rather than the data."""
+    keys = jnp.stack([jax.random.PRNGKey(50), jax.random.PRNGKey(51)])
+    copy = lambda t: jax.tree.map(jnp.copy, t)
+    cases = (("bc", trainer.bc_step, bc_run[1]),
+             ("grpo", lambda s, k: trainer.grpo_step(s, k, KNOBS), grpo_batch[0]))
+    for name, step, state in cases:
+        both = jax.device_get(jax.jit(jax.vmap(step, in_axes=(None, 0)))(copy(state), keys))
+        old = jax.device_get(state.params)
+        for i in range(2):
+            new, m = jax.device_get(step(copy(state), keys[i]))
+            new_v, m_v = jax.tree.map(lambda x, i=i: x[i], both)
+            for k in m:  # the floor: KL and J are zero up to rounding at π_θ = π_ref
+                np.testing.assert_allclose(m_v[k], m[k], rtol=1e-5, atol=1e-6,
+                                           err_msg=f"{name} {i} {k}")
+            assert int(new_v.step) == int(new.step) and int(new_v.skipped) == int(new.skipped)
+            diff, size = _update_norms(new_v.params, new.params, old)
+            assert size > 0.0 and diff <= 1e-3 * size, (name, i, diff, size)
