@@ -247,22 +247,23 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
             return rollout.unroll(trainer.env, agent, state0, key, t).transitions.action
         out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
                                                                repeats=repeats)
+    knobs = trainer.grpo_knobs  # traced arguments of the GRPO step: reward weights, ε_c, β
     if "grpo" in which:
-        best = _chained(trainer.grpo_step, trainer.grpo_init(params, clip_params, key), key,
-                        repeats)
+        best = _chained(lambda st, k: trainer.grpo_step(st, k, knobs),
+                        trainer.grpo_init(params, clip_params, key), key, repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
         # The two phases apart (same sizes): the update's cost as a multiple of the rollout's.
         st = trainer.grpo_init(params, clip_params, key)
         collect = jax.jit(trainer.grpo_collect)
-        t_collect = _time(collect, st, key, repeats=repeats)
-        roll = collect(st, key)
-        t_update = _time(trainer.grpo_update, st, roll, key, repeats=repeats)
+        t_collect = _time(collect, st, key, knobs, repeats=repeats)
+        roll = collect(st, key, knobs)
+        t_update = _time(trainer.grpo_update, st, roll, key, knobs, repeats=repeats)
         out.update(grpo_collect_s=t_collect, grpo_update_s=t_update,
                    grpo_update_over_collect=t_update / t_collect)
         if roof is not None:
             n_updates = cfg.grpo.epochs * cfg.grpo.minibatches
-            c = cost(trainer.grpo_update, st, roll, key)
+            c = cost(trainer.grpo_update, st, roll, key, knobs)
             c = {k: v * n_updates for k, v in c.items()}
             roof["update"] = roofline_row(c, agent_steps, agent_steps / t_update)
             roof["reward"] = roofline_row(_reward_cost(cfg, clip_params, g * m), g * m, None)
@@ -279,16 +280,17 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
                                             source="sum of 2 policy steps, env step, reward")
             else:
                 roof["rollout_step"] = dict(
-                    roofline_row(cost(trainer.grpo_collect, st, key), g * m,
+                    roofline_row(cost(trainer.grpo_collect, st, key, knobs), g * m,
                                  agent_steps / t_collect),
                     source="collect program (one scanned step plus the reset before it)")
         if profile:  # grpo_step donates its state: a fresh copy for each traced call
             from experiments.profile import profile_breakdown
             profile_breakdown("grpo", trainer.grpo_step,
-                              lambda: (trainer.grpo_init(params, clip_params, key), key), profile)
+                              lambda: (trainer.grpo_init(params, clip_params, key), key, knobs),
+                              profile)
     if "unfused" in which:
         def unfused(st, k):  # PyTorch-style: one jitted call per time step, then the update
-            return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k), k)
+            return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k, knobs), k, knobs)
         best = _chained(unfused, trainer.grpo_init(params, clip_params, key), key, repeats)
         out["unfused_agent_steps_per_s"] = agent_steps / best
         out["unfused_iteration_s"] = best
