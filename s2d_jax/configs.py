@@ -348,6 +348,29 @@ class ClipConfig:
 
 
 @dataclass(frozen=True)
+class DetectConfig:
+    """Learned detector + grounding head (models/detector.py; trained by rl/detect.py)."""
+
+    width: int = 16  # channels of the detector's first conv (2x at 1/2, 4x at 1/4 resolution)
+    d_ground: int = 32  # width of the grounding head's token and proposal embeddings
+    steps: int = 300
+    batch: int = 32  # rendered views a step
+    lr: float = 3e-3  # peak of a 10 % warm-up + cosine decay to lr / 10
+    episodes: int = 128  # pool of train-split episodes whose routes and instructions give views
+    score_threshold: float = 0.3  # a centre peak becomes a proposal from this heat score
+    grounding_threshold: float = 0.5  # a landmark proposal is grounded from this probability
+    landmarks_only: bool = True  # Proposals: landmark detections only (as the oracle's)
+
+    def __post_init__(self):
+        _at_least(self, "width d_ground steps batch episodes", 1)
+        _require(self.d_ground % 4 == 0, "DetectConfig.d_ground",
+                 "a multiple of the grounding head's 4 attention heads", self.d_ground)
+        _positive(self, "lr")
+        _in_range(self, "score_threshold", 0.0, 1.0, (False, False))
+        _in_range(self, "grounding_threshold", 0.0, 1.0, (False, False))
+
+
+@dataclass(frozen=True)
 class BCConfig:
     steps: int = 300
     batch: int = 32
@@ -426,6 +449,7 @@ class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     clip: ClipConfig = field(default_factory=ClipConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     bc: BCConfig = field(default_factory=BCConfig)
     grpo: GRPOConfig = field(default_factory=GRPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
