@@ -1,0 +1,396 @@
+"""Training and evaluation of the learned detector and grounding head (models/detector.py).
+
+Data. Views come from TRAIN-split scenes only, paired with a train-split episode of the
+same scene so that an instruction and its mention labels exist: a pool of episodes and
+their expert routes is drawn once (:func:`make_pool`); each view then either sits at a
+random pose of an expert route (the poses the UAV visits at run time) or at a free
+street pose in the episode's scene (``rl.clip.sample_view_pose``: more landmark views).
+Targets come from the renderer's instance image — the objects covering at least
+``perception.min_pixels`` pixels, with their pixel boxes (``perception.instance_stats``),
+category and colour from the scene — and, for grounding, the episode's ``mention_mask``
+(a visible landmark is positive iff the instruction mentions it). Privileged labels are
+training targets only: ``perceive`` never sees them.
+
+Losses (:func:`detector_loss`, pure, (loss, metrics)): CenterNet's penalty-reduced focal
+loss on the per-class centre heat map (Gaussian targets, α = 2, β = 4), L1 on the box
+edges (cells), cross-entropy on landmark category and colour at the objects' centre
+cells, and binary cross-entropy on the grounding logits of the visible landmarks' cells.
+
+Evaluation (:func:`evaluate_detector`) on held-out scenes against the oracle of the same
+interface (``envs.perception.detect`` / ``ground``, noise-free): recall and precision at
+IoU ≥ 0.5 (greedy one-to-one matching), category and colour accuracy of the matched
+boxes, and grounding precision and recall against the oracle Γ.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from s2d_jax.configs import DetectConfig, EnvConfig, NoiseParams
+from s2d_jax.envs import actions, camera, language, perception, semantics, tasks
+from s2d_jax.envs.types import Episode, Scene
+from s2d_jax.models import detector as det_lib
+from s2d_jax.rl.clip import sample_view_pose
+
+ROUTE_FRAC = 0.5  # share of training views on expert routes (the rest: free street views)
+MAX_IMAGE_SIGMA = 0.03  # training views get Gaussian RGB noise σ ~ U[0, 0.03]
+YAW_JITTER = 0.1  # rad, std of the yaw jitter of route views
+IOU_MATCH = 0.5
+BOX_WEIGHT = 1.0
+
+
+@struct.dataclass
+class ViewPool:
+    """Episodes [P] (batched Episode), expert poses [P, T+1, 4] (row t after t actions,
+    the last repeated), num_poses [P] int32 (actions + 1) and valid [P] bool."""
+
+    episodes: Episode
+    poses: jnp.ndarray
+    num_poses: jnp.ndarray
+    valid: jnp.ndarray
+
+
+@struct.dataclass
+class Targets:
+    """Training targets of one view over its S scene objects (h×w = the head grid).
+
+    heat [h, w, 2] Gaussian centre targets, pos [h, w, 2] the centre cells; per object:
+    vis [S] (valid and ≥ min_pixels), cls [S] int32 (0 building, 1 landmark), cell [S]
+    flat centre cell, edges [S, 4] box edges from the cell centre in cells, cat [S] landmark
+    category − 1, col [S], mention [S] bool.
+    """
+
+    heat: jnp.ndarray
+    pos: jnp.ndarray
+    vis: jnp.ndarray
+    cls: jnp.ndarray
+    cell: jnp.ndarray
+    edges: jnp.ndarray
+    cat: jnp.ndarray
+    col: jnp.ndarray
+    mention: jnp.ndarray
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def expert_poses(episodes: Episode, env_cfg: EnvConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Poses [B, T+1, 4] along the expert's kinematic roll-outs and their count [B].
+
+    The yaw after action i is the start yaw plus the table's yaw changes of the actions so
+    far: turns are never blocked, so this is the simulated yaw exactly.
+    """
+    preset = env_cfg.preset
+
+    def one(ep):
+        carry, fn = tasks.expert_policy(ep, preset)
+        roll = tasks.simulate(ep, fn, preset, env_cfg.max_steps, None, carry,
+                              env_cfg.collision_margin)
+        dyaw = jnp.asarray(actions.action_table(preset))[roll["actions"], 3]
+        yaw = ep.start_pose[3] + jnp.concatenate([jnp.zeros(1), jnp.cumsum(dyaw)])
+        return (jnp.concatenate([roll["positions"], actions.wrap_angle(yaw)[:, None]], -1),
+                roll["num_steps"] + 1)
+
+    return jax.vmap(one)(episodes)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def make_pool(key, env_cfg: EnvConfig, num_episodes: int) -> ViewPool:
+    """Fresh train-split episodes [P] and their expert routes (see the module docstring)."""
+    episodes, ok = tasks.sample_split_episodes(key, "train", num_episodes, env_cfg)
+    poses, n = expert_poses(episodes, env_cfg)
+    return ViewPool(episodes=episodes, poses=poses, num_poses=n.astype(jnp.int32), valid=ok)
+
+
+def make_targets(inst, scene: Scene, mention, min_pixels: int) -> Targets:
+    """Targets of one view from its instance image inst [H, W] (see :class:`Targets`)."""
+    h, w = inst.shape
+    gh, gw = h // det_lib.STRIDE, w // det_lib.STRIDE
+    s = scene.category.shape[0]
+    count, box = perception.instance_stats(inst, s)
+    vis = scene.valid & (count >= min_pixels)
+    cls = (scene.category > 0).astype(jnp.int32)
+    b = box.astype(jnp.float32) / det_lib.STRIDE  # in cells
+    gj = jnp.clip(jnp.floor(0.5 * (b[:, 0] + b[:, 2])), 0, gw - 1)
+    gi = jnp.clip(jnp.floor(0.5 * (b[:, 1] + b[:, 3])), 0, gh - 1)
+    cell = (gi * gw + gj).astype(jnp.int32)
+    edges = b - jnp.stack([gj, gi, gj, gi], -1) - 0.5
+    # CenterNet targets: a Gaussian per object at its centre cell, σ = size / 6 (≥ ¼ cell).
+    sig = jnp.maximum(jnp.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], -1) / 6.0, 0.25)
+    yy, xx = jnp.meshgrid(jnp.arange(gh), jnp.arange(gw), indexing="ij")
+    g = jnp.exp(-0.5 * (((xx[None] - gj[:, None, None]) / sig[:, 0, None, None]) ** 2
+                        + ((yy[None] - gi[:, None, None]) / sig[:, 1, None, None]) ** 2))
+    of_cls = vis[:, None] & (cls[:, None] == jnp.arange(det_lib.NUM_CLASSES))  # [S, 2]
+    heat = jnp.max(jnp.where(of_cls[:, None, None, :], g[..., None], 0.0), axis=0)
+    pos = jnp.zeros((gh * gw, det_lib.NUM_CLASSES), bool).at[cell].max(of_cls)
+    return Targets(heat=heat, pos=pos.reshape(gh, gw, -1), vis=vis, cls=cls, cell=cell,
+                   edges=edges, cat=jnp.maximum(scene.category - 1, 0), col=scene.color,
+                   mention=mention.astype(bool) & vis & (cls == 1))
+
+
+def sample_batch(key, pool: ViewPool, env_cfg: EnvConfig, batch: int):
+    """Rendered training views: (rgb [B, H, W, 3], Targets [B], tokens [B, N], masks [B, N])."""
+    def one(k):
+        k_ep, k_t, k_mode, k_pose, k_yaw, k_sig, k_render = jax.random.split(k, 7)
+        i = jax.random.categorical(k_ep, jnp.where(pool.valid, 0.0, -jnp.inf))
+        ep = jax.tree.map(lambda x: x[i], pool.episodes)
+        route = pool.poses[i, jax.random.randint(k_t, (), 0, pool.num_poses[i])]
+        route = route.at[3].add(YAW_JITTER * jax.random.normal(k_yaw))
+        free = sample_view_pose(k_pose, ep.scene, env_cfg)
+        pose = jnp.where(jax.random.bernoulli(k_mode, ROUTE_FRAC), route, free)
+        sigma = jax.random.uniform(k_sig) * MAX_IMAGE_SIGMA
+        rgb, _, inst = camera.render(ep.scene, pose, env_cfg.camera, k_render, sigma)
+        tg = make_targets(inst, ep.scene, ep.mention_mask, env_cfg.perception.min_pixels)
+        return rgb, tg, ep.tokens, ep.token_mask
+
+    return jax.vmap(one)(jax.random.split(key, batch))
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def _view_terms(params, out: det_lib.DetectorOutput, tg: Targets, tokens, token_mask):
+    """Summed loss terms and their normalisers for one view."""
+    lp, lq = jax.nn.log_sigmoid(out.heat), jax.nn.log_sigmoid(-out.heat)  # log p, log(1-p)
+    p = jnp.exp(lp)
+    focal = jnp.where(tg.pos, (1 - p) ** 2 * lp, (1 - tg.heat) ** 4 * p ** 2 * lq)
+    n_cls = det_lib.NUM_CLASSES
+    pick = lambda x: jnp.take_along_axis(x.reshape(-1, n_cls, *x.shape[3:])[tg.cell],
+                                         tg.cls[:, None, None], axis=1)[:, 0]
+    l1 = jnp.sum(jnp.abs(pick(out.box) - tg.edges), -1)
+    lm = tg.vis & (tg.cls == det_lib.LANDMARK)
+    cat_logits = out.cat.reshape(-1, det_lib.NUM_LM)[tg.cell]
+    ce_cat = optax.softmax_cross_entropy_with_integer_labels(cat_logits, tg.cat)
+    ce_col = optax.softmax_cross_entropy_with_integer_labels(pick(out.col), tg.col)
+    logits = det_lib.ground_logits(params, det_lib.cell_query(out, tg.cell, tg.cls), tokens,
+                                   token_mask)
+    bce = optax.sigmoid_binary_cross_entropy(logits, tg.mention.astype(jnp.float32))
+    ground_hit = (logits > 0) == tg.mention
+    vis = tg.vis.astype(jnp.float32)
+    lmf = lm.astype(jnp.float32)
+    return {"heat": -jnp.sum(focal), "n_pos": jnp.sum(tg.pos),
+            "box": jnp.sum(l1 * vis), "col": jnp.sum(ce_col * vis), "n_obj": jnp.sum(vis),
+            "cat": jnp.sum(ce_cat * lmf), "ground": jnp.sum(bce * lmf), "n_lm": jnp.sum(lmf),
+            "cat_hit": jnp.sum((jnp.argmax(cat_logits, -1) == tg.cat) * lmf),
+            "ground_hit": jnp.sum(ground_hit * lmf)}
+
+
+def detector_loss(params: det_lib.DetectorParams, rgb, targets: Targets, tokens, masks):
+    """Detector + grounding loss of a batch rgb [B, H, W, 3]; returns (loss, metrics).
+
+    loss = focal / #centres + BOX_WEIGHT · L1 / #objects + CE_col / #objects
+           + CE_cat / #landmarks + BCE_ground / #landmarks, normalised over the batch.
+    """
+    chex.assert_rank(rgb, 4)
+    out = det_lib.apply_detector(params, rgb)
+    t = jax.vmap(functools.partial(_view_terms, params))(out, targets, tokens, masks)
+    t = jax.tree.map(jnp.sum, t)
+    n_pos, n_obj, n_lm = (jnp.maximum(t[k].astype(jnp.float32), 1.0)
+                          for k in ("n_pos", "n_obj", "n_lm"))
+    terms = {"heat": t["heat"] / n_pos, "box": BOX_WEIGHT * t["box"] / n_obj,
+             "col": t["col"] / n_obj, "cat": t["cat"] / n_lm, "ground": t["ground"] / n_lm}
+    loss = sum(terms.values())
+    metrics = {f"detect/{k}": v for k, v in terms.items()}
+    metrics.update({"detect/loss": loss, "detect/cat_acc_train": t["cat_hit"] / n_lm,
+                    "detect/ground_acc_train": t["ground_hit"] / n_lm})
+    return loss, metrics
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def init_params(key, env_cfg: EnvConfig, detect_cfg: DetectConfig) -> det_lib.DetectorParams:
+    """Fresh detector parameters for the env's views and instructions."""
+    cam = env_cfg.camera
+    return det_lib.init_detector(key, detect_cfg, language.default_vocabulary().size,
+                                 (cam.height, cam.width), env_cfg.task.max_tokens)
+
+
+def train_detector(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, progress_cb=None):
+    """Train the detector and grounding head with Adam on fresh rendered batches.
+
+    Learning rate: 10 % linear warm-up to ``detect_cfg.lr``, cosine decay to lr / 10;
+    gradients clipped to global norm 1. ``progress_cb(step, metrics)`` (floats) is called
+    every tenth of the run and after the last step. Returns (params, metrics) with the
+    loss terms averaged over the last 10 steps, "detect/loss_first", "detect/pool_s"
+    (drawing the episode pool) and "detect/train_s" (the step loop, compilation included).
+    """
+    det_lib.check_image_hw((env_cfg.camera.height, env_cfg.camera.width))
+    k_init, k_pool, k_data = jax.random.split(key, 3)
+    params = init_params(k_init, env_cfg, detect_cfg)
+    t0 = time.perf_counter()
+    pool = jax.block_until_ready(make_pool(k_pool, env_cfg, detect_cfg.episodes))
+    pool_s = time.perf_counter() - t0
+    steps = detect_cfg.steps
+    warmup = max(1, steps // 10)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(
+        optax.warmup_cosine_decay_schedule(0.0, detect_cfg.lr, warmup, max(steps, warmup + 1),
+                                           detect_cfg.lr / 10.0)))
+
+    @jax.jit
+    def step(params, opt_state, pool, k):
+        batch = sample_batch(k, pool, env_cfg, detect_cfg.batch)
+        (_, m), grads = jax.value_and_grad(detector_loss, has_aux=True)(params, *batch)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, m
+
+    opt_state = opt.init(params)
+    history = []
+    every = max(1, steps // 10)
+    t0 = time.perf_counter()
+    for i, k in enumerate(jax.random.split(k_data, steps)):
+        params, opt_state, m = step(params, opt_state, pool, k)
+        history.append(m)
+        if progress_cb is not None and ((i + 1) % every == 0 or i + 1 == steps):
+            progress_cb(i + 1, {name: float(v) for name, v in m.items()})
+    hist = jax.tree.map(lambda *x: np.asarray(jnp.stack(x)), *history)
+    metrics = {k: float(v[-10:].mean()) for k, v in hist.items()}
+    metrics.update({"detect/loss_first": float(hist["detect/loss"][0]),
+                    "detect/pool_s": pool_s, "detect/train_s": time.perf_counter() - t0})
+    return params, metrics
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def box_iou(a, b) -> jnp.ndarray:
+    """Pairwise IoU [P, G] of int pixel boxes a [P, 4], b [G, 4] (u0, v0, u1, v1)."""
+    a, b = a.astype(jnp.float32)[:, None], b.astype(jnp.float32)[None]
+    iw = jnp.maximum(jnp.minimum(a[..., 2], b[..., 2]) - jnp.maximum(a[..., 0], b[..., 0]), 0)
+    ih = jnp.maximum(jnp.minimum(a[..., 3], b[..., 3]) - jnp.maximum(a[..., 1], b[..., 1]), 0)
+    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])
+    inter = iw * ih
+    return inter / jnp.maximum(area(a) + area(b) - inter, 1e-6)
+
+
+def match_boxes(pred, pred_valid, gt, gt_valid, thr: float = IOU_MATCH) -> jnp.ndarray:
+    """Greedy one-to-one matching by descending IoU ≥ thr: the gt row of each pred row
+    [P] int32 (−1 unmatched). pred [P, 4], gt [G, 4] with validity [P], [G]."""
+    iou = jnp.where(pred_valid[:, None] & gt_valid[None, :], box_iou(pred, gt), -1.0)
+
+    def body(_, carry):
+        iou, assign = carry
+        flat = jnp.argmax(iou)
+        r, c = flat // iou.shape[1], flat % iou.shape[1]
+        ok = iou[r, c] >= thr
+        assign = jnp.where(ok, assign.at[r].set(c), assign)
+        iou = jnp.where(ok, iou.at[r, :].set(-1.0).at[:, c].set(-1.0), iou)
+        return iou, assign
+
+    init = (iou, jnp.full((pred.shape[0],), -1, jnp.int32))
+    return jax.lax.fori_loop(0, min(pred.shape[0], gt.shape[0]), body, init)[1]
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg: DetectConfig):
+    """Summed counts over views, one route view per (episode, key) pair."""
+    poses, n = expert_poses(episodes, env_cfg)
+    pcfg = env_cfg.perception
+
+    def one(ep, pose_seq, n_i, k):
+        k_t, k_r, k_d = jax.random.split(k, 3)
+        pose = pose_seq[jax.random.randint(k_t, (), 0, n_i)]
+        rgb, depth, inst = camera.render(ep.scene, pose, env_cfg.camera, k_r)
+        oracle = perception.detect(inst, depth, ep.scene, k_d, NoiseParams(), pcfg)
+        oracle_g = perception.ground(inst, ep.scene, ep.mention_mask, pcfg)
+        props, gnd = det_lib.perceive(params, rgb, ep.tokens, ep.token_mask, detect_cfg, pcfg)
+        a = match_boxes(props.box, props.valid, oracle.box, oracle.valid)
+        hit = a >= 0
+        ref = oracle.desc[jnp.maximum(a, 0)]  # descriptor of the matched oracle row
+        c = semantics.NUM_CATEGORIES
+        cat_ok = jnp.argmax(props.desc[:, :c], -1) == jnp.argmax(ref[:, :c], -1)
+        col_ok = jnp.argmax(props.desc[:, c:], -1) == jnp.argmax(ref[:, c:], -1)
+        ga = match_boxes(gnd.box, gnd.valid, oracle_g.box, oracle_g.valid)
+        return {"gt": jnp.sum(oracle.valid), "pred": jnp.sum(props.valid), "hit": jnp.sum(hit),
+                "cat": jnp.sum(hit & cat_ok), "col": jnp.sum(hit & col_ok),
+                "g_gt": jnp.sum(oracle_g.valid), "g_pred": jnp.sum(gnd.valid),
+                "g_hit": jnp.sum(ga >= 0)}
+
+    views = keys.shape[1]
+    rep = lambda x: jnp.repeat(x, views, axis=0)
+    out = jax.vmap(one)(jax.tree.map(rep, episodes), rep(poses), rep(n), keys.reshape(-1, *keys.shape[2:]))
+    return jax.tree.map(jnp.sum, out)
+
+
+def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
+                      detect_cfg: DetectConfig, episodes: int = 32, views: int = 4,
+                      split: str = "val_unseen") -> dict:
+    """Quality of :func:`~s2d_jax.models.detector.perceive` on ``split``'s fixed episodes.
+
+    ``views`` random poses along each episode's expert route, rendered noise-free, are
+    compared with the oracle's proposals and Γ. Returns floats: "det/recall",
+    "det/precision" (IoU ≥ 0.5), "det/cat_acc", "det/col_acc" (of matched boxes),
+    "ground/recall", "ground/precision" (IoU ≥ 0.5 against the oracle Γ) and the counts
+    "det/gt", "det/pred", "ground/gt", "ground/pred".
+    """
+    if episodes < 1 or views < 1:
+        raise ValueError(f"evaluate_detector: episodes and views must be >= 1, got "
+                         f"{episodes}, {views}")
+    eps = tasks.make_split(split, episodes, env_cfg)
+    keys = jax.random.split(key, episodes * views).reshape(episodes, views, 2)
+    s = {k: float(v) for k, v in _eval_views(params, eps, keys, env_cfg, detect_cfg).items()}
+    ratio = lambda a, b: s[a] / max(s[b], 1.0)
+    return {"det/recall": ratio("hit", "gt"), "det/precision": ratio("hit", "pred"),
+            "det/cat_acc": ratio("cat", "hit"), "det/col_acc": ratio("col", "hit"),
+            "ground/recall": ratio("g_hit", "g_gt"), "ground/precision": ratio("g_hit", "g_pred"),
+            "det/gt": s["gt"], "det/pred": s["pred"], "ground/gt": s["g_gt"],
+            "ground/pred": s["g_pred"]}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _tree(params: det_lib.DetectorParams) -> dict:
+    sizes = {k: np.asarray(getattr(params, k), np.int32)
+             for k in ("width", "d_ground", "vocab_size")}
+    return {"det": params.det, "ground": params.ground, "sizes": sizes}
+
+
+def save_detector(path: str, params: det_lib.DetectorParams) -> str:
+    """Write ``params`` to the orbax checkpoint directory ``path`` (atomic, overwrites)."""
+    import orbax.checkpoint as ocp
+
+    path = os.path.abspath(path)
+    with ocp.StandardCheckpointer() as ckptr:
+        ckptr.save(path, _tree(params), force=True)
+        ckptr.wait_until_finished()
+    return path
+
+
+def load_detector(path: str, like: det_lib.DetectorParams) -> det_lib.DetectorParams:
+    """Restore a :func:`save_detector` checkpoint into the structure of ``like``.
+
+    Raises FileNotFoundError naming ``path`` if it is missing, ValueError naming it (and
+    the size that differs, where one does) if it was written for another configuration.
+    """
+    import orbax.checkpoint as ocp
+
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"detector checkpoint {path!r} does not exist")
+    want = _tree(like)
+    with ocp.StandardCheckpointer() as ckptr:
+        try:
+            sizes = ckptr.restore(path)["sizes"]
+        except Exception as err:  # noqa: BLE001 - re-raised with the path named
+            raise ValueError(f"detector checkpoint {path!r} could not be read: {err}") from None
+        for name, ref in want["sizes"].items():
+            if name not in sizes or int(sizes[name]) != int(ref):
+                raise ValueError(f"detector checkpoint {path!r} was written for another "
+                                 f"configuration: {name} is {sizes.get(name)}, expected {ref}")
+        try:
+            got = ckptr.restore(path, jax.tree.map(ocp.utils.to_shape_dtype_struct, want))
+        except Exception as err:  # noqa: BLE001 - structure or shape mismatch
+            raise ValueError(f"detector checkpoint {path!r} does not match the expected "
+                             f"parameters: {str(err).splitlines()[0]}") from None
+    got = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), got)
+    return like.replace(det=got["det"], ground=got["ground"])
