@@ -355,7 +355,7 @@ class DetectConfig:
     d_ground: int = 32  # width of the grounding head's token and proposal embeddings
     steps: int = 300
     batch: int = 32  # rendered views a step
-    lr: float = 3e-3  # peak of a 10 % warm-up + cosine decay to lr / 10
+    lr: float = 1e-2  # peak of a 10 % warm-up + cosine decay to lr / 10 (quick: 3e-3 learnt less)
     episodes: int = 128  # pool of train-split episodes whose routes and instructions give views
     score_threshold: float = 0.3  # a centre peak becomes a proposal from this heat score
     grounding_threshold: float = 0.5  # a landmark proposal is grounded from this probability
@@ -518,6 +518,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # so BC sees 11,200 expert episodes instead of 5,600 in about the same time.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
+        detect=DetectConfig(steps=400, batch=32, episodes=64),  # episodes = eval.episodes
         bc=BCConfig(steps=700, batch=16, lr=3e-3, horizon=40, replay="stored"),
         grpo=GRPOConfig(iterations=20, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40),
@@ -533,6 +534,7 @@ _PRESETS: dict[str, TrainConfig] = {
         env=EnvConfig(camera=CameraConfig(width=64, height=64)),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
         clip=ClipConfig(steps=1000, batch=256),
+        detect=DetectConfig(steps=1500, batch=128, episodes=256),
         bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=60),
@@ -545,6 +547,7 @@ _PRESETS: dict[str, TrainConfig] = {
         env=EnvConfig(camera=CameraConfig(width=16, height=16), max_steps=30),
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
+        detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
         bc=BCConfig(steps=4, batch=8, lr=3e-3, horizon=24, schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=2, group_size=2, epochs=1,
                         minibatches=1, horizon=12),

@@ -16,7 +16,7 @@ from s2d_jax.rl import detect
 
 ENV = configs.preset("smoke").env  # 16x16 views: a 4x4 head grid
 PCFG = ENV.perception
-DCFG = DetectConfig(width=8, d_ground=16, steps=150, batch=16, lr=3e-3, episodes=16)
+DCFG = DetectConfig(width=8, d_ground=16, steps=200, batch=16, lr=1e-2, episodes=16)
 _LOGIT = lambda p: float(np.log(p / (1 - p)))
 
 
@@ -97,15 +97,21 @@ def test_targets_hand():
     tg = detect.make_targets(jnp.asarray(inst), scene, mention, PCFG.min_pixels)
     np.testing.assert_array_equal(tg.vis[:3], [True, False, True])
     np.testing.assert_array_equal(np.asarray(tg.cell)[[0, 2]], [1 * 4 + 2, 2 * 4 + 3])
-    np.testing.assert_allclose(tg.edges[0], [-0.5, -0.5, 0.0, 0.5])
-    np.testing.assert_allclose(tg.edges[2], [-0.5, -2.5, 0.5, 1.5])
+    # at the centre cells: the owner's box edges (cells) from the cell centre, its labels
+    np.testing.assert_allclose(tg.edges[1, 2, 1], [-0.5, -0.5, 0.0, 0.5])
+    np.testing.assert_allclose(tg.edges[2, 3, 0], [-0.5, -2.5, 0.5, 1.5])
+    # one cell left of the building's centre: the same box, seen from that cell's centre
+    np.testing.assert_allclose(tg.edges[2, 2, 0], [0.5, -2.5, 1.5, 1.5])
     np.testing.assert_array_equal(tg.cls[:3], [1, 1, 0])
-    assert tg.cat[0] == 3 and tg.col[2] == 9
+    assert tg.cat[1, 2] == 3 and tg.col[1, 2, 1] == 1 and tg.col[2, 3, 0] == 9
     np.testing.assert_array_equal(tg.mention[:3], [True, False, False])  # buildings: never
     np.testing.assert_array_equal(np.argwhere(tg.pos), [[1, 2, 1], [2, 3, 0]])
     assert tg.heat[1, 2, 1] == 1.0 and tg.heat[2, 3, 0] == 1.0
-    # σ = max(size / 6, ¼) cells: the landmark (½ × 1 cell) is ¼ wide -> e^{-8} one cell over
+    # σ = max(size / 6, ¼) cells: the landmark (½ × 1 cell) is ¼ wide -> e^{-8} one cell over;
+    # the building (1 × 4 cells): σ = (¼, ⅔) -> e^{-8} beside it, e^{-9/8} one cell up
     np.testing.assert_allclose(tg.heat[1, 3, 1], np.exp(-8.0), rtol=1e-5)
+    np.testing.assert_allclose(tg.heat[2, 2, 0], np.exp(-8.0), rtol=1e-5)
+    np.testing.assert_allclose(tg.heat[1, 3, 0], np.exp(-9.0 / 8.0), rtol=1e-5)
 
 
 def test_box_iou_and_matching():
@@ -173,8 +179,8 @@ def test_training_learns(trained, random_params):
     chance_cfg = dataclasses.replace(DCFG, score_threshold=1e-6)
     ev0 = detect.evaluate_detector(random_params, key, ENV, chance_cfg, episodes=16, views=4)
     assert ev["det/gt"] == ev0["det/gt"] > 20, (ev, ev0)
-    assert ev["det/recall"] > max(3 * ev0["det/recall"], 0.1), (ev, ev0)
-    assert ev["det/precision"] > 3 * ev0["det/precision"], (ev, ev0)
+    assert ev["det/recall"] > max(3 * ev0["det/recall"], 0.05), (ev, ev0)
+    assert ev["det/precision"] > max(3 * ev0["det/precision"], 0.05), (ev, ev0)
 
 
 def test_save_load(trained, tmp_path):

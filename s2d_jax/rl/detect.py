@@ -1,8 +1,9 @@
 """Training and evaluation of the learned detector and grounding head (models/detector.py).
 
 Data. Views come from TRAIN-split scenes only, paired with a train-split episode of the
-same scene so that an instruction and its mention labels exist: a pool of episodes and
-their expert routes is drawn once (:func:`make_pool`); each view then either sits at a
+same scene so that an instruction and its mention labels exist: the train split's fixed
+episodes and their expert routes form a pool (:func:`make_pool`); each view then either
+sits at a
 random pose of an expert route (the poses the UAV visits at run time) or at a free
 street pose in the episode's scene (``rl.clip.sample_view_pose``: more landmark views).
 Targets come from the renderer's instance image — the objects covering at least
@@ -51,32 +52,33 @@ BOX_WEIGHT = 1.0
 @struct.dataclass
 class ViewPool:
     """Episodes [P] (batched Episode), expert poses [P, T+1, 4] (row t after t actions,
-    the last repeated), num_poses [P] int32 (actions + 1) and valid [P] bool."""
+    the last repeated) and num_poses [P] int32 (actions + 1)."""
 
     episodes: Episode
     poses: jnp.ndarray
     num_poses: jnp.ndarray
-    valid: jnp.ndarray
 
 
 @struct.dataclass
 class Targets:
     """Training targets of one view over its S scene objects (h×w = the head grid).
 
-    heat [h, w, 2] Gaussian centre targets, pos [h, w, 2] the centre cells; per object:
-    vis [S] (valid and ≥ min_pixels), cls [S] int32 (0 building, 1 landmark), cell [S]
-    flat centre cell, edges [S, 4] box edges from the cell centre in cells, cat [S] landmark
-    category − 1, col [S], mention [S] bool.
+    Per cell and class: heat [h, w, 2] Gaussian centre targets (also the weights of the
+    dense terms), pos [h, w, 2] the centre cells, and the targets of the object whose
+    Gaussian is largest there: edges [h, w, 2, 4] its box edges from the cell centre (in
+    cells), cat [h, w] its landmark category − 1 (landmark channel), col [h, w, 2] its
+    colour. Per object: vis [S] (valid and ≥ min_pixels), cls [S] int32 (0 building,
+    1 landmark), cell [S] flat centre cell, mention [S] bool (a visible, mentioned landmark).
     """
 
     heat: jnp.ndarray
     pos: jnp.ndarray
-    vis: jnp.ndarray
-    cls: jnp.ndarray
-    cell: jnp.ndarray
     edges: jnp.ndarray
     cat: jnp.ndarray
     col: jnp.ndarray
+    vis: jnp.ndarray
+    cls: jnp.ndarray
+    cell: jnp.ndarray
     mention: jnp.ndarray
 
 
@@ -103,12 +105,18 @@ def expert_poses(episodes: Episode, env_cfg: EnvConfig) -> tuple[jnp.ndarray, jn
     return jax.vmap(one)(episodes)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def make_pool(key, env_cfg: EnvConfig, num_episodes: int) -> ViewPool:
-    """Fresh train-split episodes [P] and their expert routes (see the module docstring)."""
-    episodes, ok = tasks.sample_split_episodes(key, "train", num_episodes, env_cfg)
-    poses, n = expert_poses(episodes, env_cfg)
-    return ViewPool(episodes=episodes, poses=poses, num_poses=n.astype(jnp.int32), valid=ok)
+_expert_poses = jax.jit(expert_poses, static_argnums=1)
+
+
+def make_pool(env_cfg: EnvConfig, num_episodes: int) -> ViewPool:
+    """The train split's first ``num_episodes`` fixed episodes and their expert routes.
+
+    ``tasks.make_split`` builds them with its cached batched sampler: the evaluation of
+    the same number of episodes of any split reuses that compiled program.
+    """
+    episodes = tasks.make_split("train", num_episodes, env_cfg)
+    poses, n = _expert_poses(episodes, env_cfg)
+    return ViewPool(episodes=episodes, poses=poses, num_poses=n.astype(jnp.int32))
 
 
 def make_targets(inst, scene: Scene, mention, min_pixels: int) -> Targets:
@@ -123,17 +131,21 @@ def make_targets(inst, scene: Scene, mention, min_pixels: int) -> Targets:
     gj = jnp.clip(jnp.floor(0.5 * (b[:, 0] + b[:, 2])), 0, gw - 1)
     gi = jnp.clip(jnp.floor(0.5 * (b[:, 1] + b[:, 3])), 0, gh - 1)
     cell = (gi * gw + gj).astype(jnp.int32)
-    edges = b - jnp.stack([gj, gi, gj, gi], -1) - 0.5
     # CenterNet targets: a Gaussian per object at its centre cell, σ = size / 6 (≥ ¼ cell).
     sig = jnp.maximum(jnp.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], -1) / 6.0, 0.25)
     yy, xx = jnp.meshgrid(jnp.arange(gh), jnp.arange(gw), indexing="ij")
     g = jnp.exp(-0.5 * (((xx[None] - gj[:, None, None]) / sig[:, 0, None, None]) ** 2
                         + ((yy[None] - gi[:, None, None]) / sig[:, 1, None, None]) ** 2))
     of_cls = vis[:, None] & (cls[:, None] == jnp.arange(det_lib.NUM_CLASSES))  # [S, 2]
-    heat = jnp.max(jnp.where(of_cls[:, None, None, :], g[..., None], 0.0), axis=0)
+    g = jnp.where(of_cls[:, None, None, :], g[..., None], 0.0)  # [S, h, w, 2]
+    heat, owner = jnp.max(g, axis=0), jnp.argmax(g, axis=0)  # [h, w, 2]
     pos = jnp.zeros((gh * gw, det_lib.NUM_CLASSES), bool).at[cell].max(of_cls)
-    return Targets(heat=heat, pos=pos.reshape(gh, gw, -1), vis=vis, cls=cls, cell=cell,
-                   edges=edges, cat=jnp.maximum(scene.category - 1, 0), col=scene.color,
+    # Box, category and colour are regressed at every cell near a centre, weighted by the
+    # heat target (TTFNet): a peak one cell off the true centre still reads a trained box.
+    centre = jnp.stack([xx, yy, xx, yy], -1)[:, :, None, :] + 0.5
+    return Targets(heat=heat, pos=pos.reshape(gh, gw, -1), edges=b[owner] - centre,
+                   cat=jnp.maximum(scene.category[owner[..., det_lib.LANDMARK]] - 1, 0),
+                   col=scene.color[owner], vis=vis, cls=cls, cell=cell,
                    mention=mention.astype(bool) & vis & (cls == 1))
 
 
@@ -141,7 +153,7 @@ def sample_batch(key, pool: ViewPool, env_cfg: EnvConfig, batch: int):
     """Rendered training views: (rgb [B, H, W, 3], Targets [B], tokens [B, N], masks [B, N])."""
     def one(k):
         k_ep, k_t, k_mode, k_pose, k_yaw, k_sig, k_render = jax.random.split(k, 7)
-        i = jax.random.categorical(k_ep, jnp.where(pool.valid, 0.0, -jnp.inf))
+        i = jax.random.randint(k_ep, (), 0, pool.num_poses.shape[0])
         ep = jax.tree.map(lambda x: x[i], pool.episodes)
         route = pool.poses[i, jax.random.randint(k_t, (), 0, pool.num_poses[i])]
         route = route.at[3].add(YAW_JITTER * jax.random.normal(k_yaw))
@@ -163,45 +175,43 @@ def _view_terms(params, out: det_lib.DetectorOutput, tg: Targets, tokens, token_
     lp, lq = jax.nn.log_sigmoid(out.heat), jax.nn.log_sigmoid(-out.heat)  # log p, log(1-p)
     p = jnp.exp(lp)
     focal = jnp.where(tg.pos, (1 - p) ** 2 * lp, (1 - tg.heat) ** 4 * p ** 2 * lq)
-    n_cls = det_lib.NUM_CLASSES
-    pick = lambda x: jnp.take_along_axis(x.reshape(-1, n_cls, *x.shape[3:])[tg.cell],
-                                         tg.cls[:, None, None], axis=1)[:, 0]
-    l1 = jnp.sum(jnp.abs(pick(out.box) - tg.edges), -1)
-    lm = tg.vis & (tg.cls == det_lib.LANDMARK)
-    cat_logits = out.cat.reshape(-1, det_lib.NUM_LM)[tg.cell]
-    ce_cat = optax.softmax_cross_entropy_with_integer_labels(cat_logits, tg.cat)
-    ce_col = optax.softmax_cross_entropy_with_integer_labels(pick(out.col), tg.col)
+    w, w_lm = tg.heat, tg.heat[..., det_lib.LANDMARK]  # [h, w, 2], [h, w]
+    l1 = jnp.sum(jnp.abs(out.box - tg.edges), -1)
+    ce = optax.softmax_cross_entropy_with_integer_labels
+    ce_cat, ce_col = ce(out.cat, tg.cat), ce(out.col, tg.col)
+    pos_lm = tg.pos[..., det_lib.LANDMARK]
     logits = det_lib.ground_logits(params, det_lib.cell_query(out, tg.cell, tg.cls), tokens,
                                    token_mask)
     bce = optax.sigmoid_binary_cross_entropy(logits, tg.mention.astype(jnp.float32))
-    ground_hit = (logits > 0) == tg.mention
-    vis = tg.vis.astype(jnp.float32)
-    lmf = lm.astype(jnp.float32)
+    lm = (tg.vis & (tg.cls == det_lib.LANDMARK)).astype(jnp.float32)
     return {"heat": -jnp.sum(focal), "n_pos": jnp.sum(tg.pos),
-            "box": jnp.sum(l1 * vis), "col": jnp.sum(ce_col * vis), "n_obj": jnp.sum(vis),
-            "cat": jnp.sum(ce_cat * lmf), "ground": jnp.sum(bce * lmf), "n_lm": jnp.sum(lmf),
-            "cat_hit": jnp.sum((jnp.argmax(cat_logits, -1) == tg.cat) * lmf),
-            "ground_hit": jnp.sum(ground_hit * lmf)}
+            "box": jnp.sum(l1 * w), "col": jnp.sum(ce_col * w), "w": jnp.sum(w),
+            "cat": jnp.sum(ce_cat * w_lm), "w_lm": jnp.sum(w_lm),
+            "ground": jnp.sum(bce * lm), "n_lm": jnp.sum(lm), "n_pos_lm": jnp.sum(pos_lm),
+            "cat_hit": jnp.sum((jnp.argmax(out.cat, -1) == tg.cat) & pos_lm),
+            "ground_hit": jnp.sum(((logits > 0) == tg.mention) * lm)}
 
 
 def detector_loss(params: det_lib.DetectorParams, rgb, targets: Targets, tokens, masks):
     """Detector + grounding loss of a batch rgb [B, H, W, 3]; returns (loss, metrics).
 
-    loss = focal / #centres + BOX_WEIGHT · L1 / #objects + CE_col / #objects
-           + CE_cat / #landmarks + BCE_ground / #landmarks, normalised over the batch.
+    loss = focal / #centres + (BOX_WEIGHT · L1 + CE_col) / Σ heat + CE_cat / Σ heat_lm
+           + BCE_ground / #visible landmarks; the dense terms are heat-weighted sums over
+    the cells, every sum over the whole batch. Metrics: the terms, "detect/loss", and the
+    category accuracy at landmark centres and grounding accuracy (logit > 0) in the batch.
     """
     chex.assert_rank(rgb, 4)
     out = det_lib.apply_detector(params, rgb)
     t = jax.vmap(functools.partial(_view_terms, params))(out, targets, tokens, masks)
-    t = jax.tree.map(jnp.sum, t)
-    n_pos, n_obj, n_lm = (jnp.maximum(t[k].astype(jnp.float32), 1.0)
-                          for k in ("n_pos", "n_obj", "n_lm"))
-    terms = {"heat": t["heat"] / n_pos, "box": BOX_WEIGHT * t["box"] / n_obj,
-             "col": t["col"] / n_obj, "cat": t["cat"] / n_lm, "ground": t["ground"] / n_lm}
+    t = jax.tree.map(lambda v: jnp.sum(v).astype(jnp.float32), t)
+    n = lambda k: jnp.maximum(t[k], 1.0)  # counts; a heat sum is ≥ its centres' count
+    terms = {"heat": t["heat"] / n("n_pos"), "box": BOX_WEIGHT * t["box"] / n("w"),
+             "col": t["col"] / n("w"), "cat": t["cat"] / n("w_lm"),
+             "ground": t["ground"] / n("n_lm")}
     loss = sum(terms.values())
     metrics = {f"detect/{k}": v for k, v in terms.items()}
-    metrics.update({"detect/loss": loss, "detect/cat_acc_train": t["cat_hit"] / n_lm,
-                    "detect/ground_acc_train": t["ground_hit"] / n_lm})
+    metrics.update({"detect/loss": loss, "detect/cat_acc_train": t["cat_hit"] / n("n_pos_lm"),
+                    "detect/ground_acc_train": t["ground_hit"] / n("n_lm")})
     return loss, metrics
 
 
@@ -222,13 +232,13 @@ def train_detector(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, progress_c
     gradients clipped to global norm 1. ``progress_cb(step, metrics)`` (floats) is called
     every tenth of the run and after the last step. Returns (params, metrics) with the
     loss terms averaged over the last 10 steps, "detect/loss_first", "detect/pool_s"
-    (drawing the episode pool) and "detect/train_s" (the step loop, compilation included).
+    (building the episode pool) and "detect/train_s" (the step loop, compilation included).
     """
     det_lib.check_image_hw((env_cfg.camera.height, env_cfg.camera.width))
-    k_init, k_pool, k_data = jax.random.split(key, 3)
+    k_init, k_data = jax.random.split(key)
     params = init_params(k_init, env_cfg, detect_cfg)
     t0 = time.perf_counter()
-    pool = jax.block_until_ready(make_pool(k_pool, env_cfg, detect_cfg.episodes))
+    pool = jax.block_until_ready(make_pool(env_cfg, detect_cfg.episodes))
     pool_s = time.perf_counter() - t0
     steps = detect_cfg.steps
     warmup = max(1, steps // 10)
