@@ -45,7 +45,8 @@ _decode = jax.jit(det.decode, static_argnums=(1, 2, 4))
 
 
 def _desc(cat, col):
-    return np.concatenate([np.eye(semantics.NUM_CATEGORIES)[cat], np.eye(semantics.NUM_COLORS)[col]])
+    return np.concatenate([np.eye(semantics.NUM_CATEGORIES)[cat],
+                           np.eye(semantics.NUM_COLORS)[col]])
 
 
 def test_decode_hand():

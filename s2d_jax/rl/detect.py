@@ -327,7 +327,8 @@ def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg:
 
     views = keys.shape[1]
     rep = lambda x: jnp.repeat(x, views, axis=0)
-    out = jax.vmap(one)(jax.tree.map(rep, episodes), rep(poses), rep(n), keys.reshape(-1, *keys.shape[2:]))
+    flat_keys = keys.reshape(-1, *keys.shape[2:])
+    out = jax.vmap(one)(jax.tree.map(rep, episodes), rep(poses), rep(n), flat_keys)
     return jax.tree.map(jnp.sum, out)
 
 
