@@ -357,6 +357,29 @@ class ClipConfig:
 
 
 @dataclass(frozen=True)
+class DetectConfig:
+    """Learned detector + grounding head (models/detector.py; trained by rl/detect.py)."""
+
+    width: int = 16  # channels of the detector's first conv (2x at 1/2, 4x at 1/4 resolution)
+    d_ground: int = 32  # width of the grounding head's token and proposal embeddings
+    steps: int = 300
+    batch: int = 32  # rendered views a step
+    lr: float = 1e-2  # peak of a 10 % warm-up + cosine decay to lr / 10 (quick: 3e-3 learnt less)
+    episodes: int = 128  # pool of train-split episodes whose routes and instructions give views
+    score_threshold: float = 0.3  # a centre peak becomes a proposal from this heat score
+    grounding_threshold: float = 0.5  # a landmark proposal is grounded from this probability
+    landmarks_only: bool = True  # Proposals: landmark detections only (as the oracle's)
+
+    def __post_init__(self):
+        _at_least(self, "width d_ground steps batch episodes", 1)
+        _require(self.d_ground % 4 == 0, "DetectConfig.d_ground",
+                 "a multiple of the grounding head's 4 attention heads", self.d_ground)
+        _positive(self, "lr")
+        _in_range(self, "score_threshold", 0.0, 1.0, (False, False))
+        _in_range(self, "grounding_threshold", 0.0, 1.0, (False, False))
+
+
+@dataclass(frozen=True)
 class BCConfig:
     steps: int = 300
     batch: int = 32
@@ -447,6 +470,7 @@ class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     clip: ClipConfig = field(default_factory=ClipConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     bc: BCConfig = field(default_factory=BCConfig)
     grpo: GRPOConfig = field(default_factory=GRPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -519,6 +543,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # so BC sees 11,200 expert episodes instead of 5,600 in about the same time.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
+        detect=DetectConfig(steps=400, batch=32, episodes=64),  # episodes = eval.episodes
         bc=BCConfig(steps=700, batch=16, lr=3e-3, horizon=40, replay="stored"),
         grpo=GRPOConfig(iterations=20, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40),
@@ -534,6 +559,7 @@ _PRESETS: dict[str, TrainConfig] = {
         env=EnvConfig(camera=CameraConfig(width=64, height=64)),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
         clip=ClipConfig(steps=1000, batch=256),
+        detect=DetectConfig(steps=1500, batch=128, episodes=256),
         bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=60),
@@ -547,6 +573,7 @@ _PRESETS: dict[str, TrainConfig] = {
         env=EnvConfig(camera=CameraConfig(width=16, height=16), max_steps=30),
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
+        detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
         bc=BCConfig(steps=4, batch=8, lr=3e-3, horizon=24, schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=2, group_size=2, epochs=1,
                         minibatches=1, horizon=12),
