@@ -10,7 +10,8 @@ import pytest
 
 from s2d_jax import configs
 from s2d_jax.configs import DetectConfig, NoiseParams
-from s2d_jax.envs import camera, perception, semantics, tasks
+from s2d_jax import interface as semantics
+from s2d_jax.envs import camera, perception, splits
 from s2d_jax.models import detector as det
 from s2d_jax.rl import detect
 
@@ -90,7 +91,7 @@ def test_targets_hand():
     inst[4:8, 8:10] = 0  # landmark 0: box (8, 4, 10, 8), centre (9, 6) px -> cell (1, 2)
     inst[12, 0] = 1  # one pixel: below min_pixels = 2
     inst[0:16, 12:16] = 2  # building 2: box (12, 0, 16, 16), centre (14, 8) -> cell (2, 3)
-    scene = tasks.scene_from_seed(0, ENV)
+    scene = splits.scene_from_seed(0, ENV)
     scene = scene.replace(category=scene.category.at[:3].set(jnp.array([4, 2, 0])),
                           color=scene.color.at[:3].set(jnp.array([1, 2, 9])),
                           valid=scene.valid.at[:3].set(True))
@@ -131,7 +132,7 @@ def test_box_iou_and_matching():
 @pytest.fixture(scope="module")
 def views():
     """Two noise-free val_unseen start views: rgb [2, H, W, 3], their episodes and oracle."""
-    eps = tasks.make_split("val_unseen", 2, ENV)
+    eps = splits.make_split("val_unseen", 2, ENV)
 
     def one(ep):
         rgb, depth, inst = camera.render(ep.scene, ep.start_pose, ENV.camera, jax.random.PRNGKey(0))

@@ -52,14 +52,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from s2d_jax.configs import DetectConfig, PerceptionConfig
-from s2d_jax.envs import semantics
-from s2d_jax.envs.types import Grounding, Proposals
+from s2d_jax import interface
+from s2d_jax.interface import Grounding, Proposals
 from s2d_jax.models.encoders import FewQueryAttention
 
 STRIDE = 4  # output stride of the heads
 NUM_CLASSES = 2  # heat channels: 0 plain building, 1 landmark
 BUILDING, LANDMARK = 0, 1
-NUM_LM = semantics.NUM_CATEGORIES - 1  # landmark categories 1..12
+NUM_LM = interface.NUM_CATEGORIES - 1  # landmark categories 1..12
 GROUND_HEADS = 4
 _PRIOR = -math.log((1 - 0.1) / 0.1)  # heat bias: p = 0.1 at init (CenterNet)
 
@@ -128,9 +128,9 @@ class DetectorNet(nn.Module):
         shape = jnp.concatenate([f, jax.lax.stop_gradient(box[..., LANDMARK, :]), coords], -1)
         cat = nn.Conv(NUM_LM, (1, 1), name="cat")(
             nn.relu(nn.Conv(4 * w, (1, 1), name="cat_hidden")(shape)))
-        col = nn.Conv(NUM_CLASSES * semantics.NUM_COLORS, (1, 1), name="col")(f)
+        col = nn.Conv(NUM_CLASSES * interface.NUM_COLORS, (1, 1), name="col")(f)
         return DetectorOutput(heat=heat, box=box, cat=cat,
-                              col=col.reshape(*lead, NUM_CLASSES, semantics.NUM_COLORS),
+                              col=col.reshape(*lead, NUM_CLASSES, interface.NUM_COLORS),
                               feat=f)
 
 
@@ -168,7 +168,7 @@ class DetectorParams:
 
 def query_dim(width: int) -> int:
     """Length Q of a proposal's grounding query: feature (4·width) ‖ 12 cat ‖ 11 colour."""
-    return 4 * width + NUM_LM + semantics.NUM_COLORS
+    return 4 * width + NUM_LM + interface.NUM_COLORS
 
 
 def check_image_hw(image_hw: tuple[int, int]) -> None:
@@ -257,11 +257,11 @@ def decode(out: DetectorOutput, image_hw: tuple[int, int], k: int, score_thresho
     box = _pixel_box(edges, cell, gw, image_hw)
     query = cell_query(out, cell, cls)
     lm_cat = 1 + jnp.argmax(out.cat.reshape(gh * gw, NUM_LM)[cell], -1)
-    category = jnp.where(cls == LANDMARK, lm_cat, semantics.BUILDING)
-    color = jnp.argmax(query[:, -semantics.NUM_COLORS:], -1)
+    category = jnp.where(cls == LANDMARK, lm_cat, interface.BUILDING)
+    color = jnp.argmax(query[:, -interface.NUM_COLORS:], -1)
     category, color = (jnp.where(valid, x, 0).astype(jnp.int32) for x in (category, color))
-    desc = jnp.concatenate([jax.nn.one_hot(category, semantics.NUM_CATEGORIES),
-                            jax.nn.one_hot(color, semantics.NUM_COLORS)], -1)
+    desc = jnp.concatenate([jax.nn.one_hot(category, interface.NUM_CATEGORIES),
+                            jax.nn.one_hot(color, interface.NUM_COLORS)], -1)
     props = Proposals(box=jnp.where(valid[:, None], box, 0), desc=desc * valid[:, None],
                       valid=valid)
     return Detections(proposals=props, score=jnp.where(valid, score, 0.0), cls=cls,

@@ -25,6 +25,8 @@ boxes, and grounding precision and recall against the oracle Γ.
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 import os
 import time
@@ -37,9 +39,12 @@ import optax
 from flax import struct
 
 from s2d_jax.configs import DetectConfig, EnvConfig, NoiseParams
-from s2d_jax.envs import actions, camera, language, perception, semantics, tasks
+from s2d_jax import interface
+from s2d_jax.envs import camera, language, perception, splits
+from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.envs.types import Episode, Scene
 from s2d_jax.models import detector as det_lib
+from s2d_jax.rl import rollout
 from s2d_jax.rl.clip import sample_view_pose
 
 ROUTE_FRAC = 0.5  # share of training views on expert routes (the rest: free street views)
@@ -86,23 +91,20 @@ class Targets:
 
 
 def expert_poses(episodes: Episode, env_cfg: EnvConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Poses [B, T+1, 4] along the expert's kinematic roll-outs and their count [B].
+    """Poses [B, T+1, 4] along the expert's roll-outs and their count [B] (actions + 1).
 
-    The yaw after action i is the start yaw plus the table's yaw changes of the actions so
-    far: turns are never blocked, so this is the simulated yaw exactly.
+    The one stepper: the expert agent drives the kinematic ``NavEnv`` through
+    ``rollout.unroll``; row t is the true pose after t actions, the last repeated once the
+    episode has ended (a finished env keeps its state).
     """
-    preset = env_cfg.preset
-
-    def one(ep):
-        carry, fn = tasks.expert_policy(ep, preset)
-        roll = tasks.simulate(ep, fn, preset, env_cfg.max_steps, None, carry,
-                              env_cfg.collision_margin)
-        dyaw = jnp.asarray(actions.action_table(preset))[roll["actions"], 3]
-        yaw = ep.start_pose[3] + jnp.concatenate([jnp.zeros(1), jnp.cumsum(dyaw)])
-        return (jnp.concatenate([roll["positions"], actions.wrap_angle(yaw)[:, None]], -1),
-                roll["num_steps"] + 1)
-
-    return jax.vmap(one)(episodes)
+    env = NavEnv(dataclasses.replace(env_cfg, dynamics="kinematic"))
+    b = episodes.start_pose.shape[0]
+    key_reset, key_roll = jax.random.split(jax.random.PRNGKey(0))
+    state0 = jax.vmap(env.reset)(jax.random.split(key_reset, b), episodes)
+    roll = rollout.unroll(env, rollout.expert_agent(env_cfg.preset), state0, key_roll,
+                          env_cfg.max_steps)
+    path = jnp.concatenate([roll.start_pose[None], roll.transitions.pose], axis=0)
+    return jnp.swapaxes(path, 0, 1), roll.num_steps + 1
 
 
 _expert_poses = jax.jit(expert_poses, static_argnums=1)
@@ -111,10 +113,10 @@ _expert_poses = jax.jit(expert_poses, static_argnums=1)
 def make_pool(env_cfg: EnvConfig, num_episodes: int) -> ViewPool:
     """The train split's first ``num_episodes`` fixed episodes and their expert routes.
 
-    ``tasks.make_split`` builds them with its cached batched sampler: the evaluation of
+    ``splits.make_split`` builds them with its cached batched sampler: the evaluation of
     the same number of episodes of any split reuses that compiled program.
     """
-    episodes = tasks.make_split("train", num_episodes, env_cfg)
+    episodes = splits.make_split("train", num_episodes, env_cfg)
     poses, n = _expert_poses(episodes, env_cfg)
     return ViewPool(episodes=episodes, poses=poses, num_poses=n.astype(jnp.int32))
 
@@ -316,7 +318,7 @@ def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg:
         a = match_boxes(props.box, props.valid, oracle.box, oracle.valid)
         hit = a >= 0
         ref = oracle.desc[jnp.maximum(a, 0)]  # descriptor of the matched oracle row
-        c = semantics.NUM_CATEGORIES
+        c = interface.NUM_CATEGORIES
         cat_ok = jnp.argmax(props.desc[:, :c], -1) == jnp.argmax(ref[:, :c], -1)
         col_ok = jnp.argmax(props.desc[:, c:], -1) == jnp.argmax(ref[:, c:], -1)
         ga = match_boxes(gnd.box, gnd.valid, oracle_g.box, oracle_g.valid)
@@ -346,7 +348,7 @@ def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
     if episodes < 1 or views < 1:
         raise ValueError(f"evaluate_detector: episodes and views must be >= 1, got "
                          f"{episodes}, {views}")
-    eps = tasks.make_split(split, episodes, env_cfg)
+    eps = splits.make_split(split, episodes, env_cfg)
     keys = jax.random.split(key, episodes * views).reshape(episodes, views, 2)
     s = {k: float(v) for k, v in _eval_views(params, eps, keys, env_cfg, detect_cfg).items()}
     ratio = lambda a, b: s[a] / max(s[b], 1.0)
