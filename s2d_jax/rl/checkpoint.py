@@ -100,3 +100,55 @@ def _first_difference(a, b, path: str = "") -> str:
             if a.get(k) != b.get(k):
                 return _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
     return f"key {path!r}: saved {a!r}, current {b!r}"
+
+
+# ----------------------------------------------------------------------------- frozen parameters
+
+
+def save_params(path: str, tree: dict) -> str:
+    """Write a parameter tree to the orbax directory ``path`` (atomic, overwrites).
+
+    ``tree`` holds the parameters and, under ``"meta"``, the static sizes (int scalars)
+    that :func:`load_params` checks first. Used for the frozen models (ψ_I/ψ_T, detector).
+    """
+    path = os.path.abspath(path)
+    with ocp.StandardCheckpointer() as ckptr:
+        ckptr.save(path, tree, force=True)
+        ckptr.wait_until_finished()
+    return path
+
+
+def load_params(path: str, want: dict, what: str) -> dict:
+    """Restore a :func:`save_params` checkpoint into the structure and dtypes of ``want``.
+
+    Raises FileNotFoundError naming ``path`` if it is missing; ValueError naming ``what``,
+    the path and the first differing entry if it was written for another configuration:
+    the static sizes under ``"meta"`` first (the clearest message), then the shapes.
+    """
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
+    with ocp.StandardCheckpointer() as ckptr:
+        try:
+            restored = ckptr.restore(path)
+        except Exception as err:  # noqa: BLE001 - re-raised with the path named
+            raise ValueError(f"{what} checkpoint {path!r} could not be read: {err}") from None
+    flat_want = dict(jax.tree_util.tree_flatten_with_path(want)[0])
+    flat_got = dict(jax.tree_util.tree_flatten_with_path(restored)[0])
+    if set(flat_want) != set(flat_got):
+        missing = sorted(map(jax.tree_util.keystr, set(flat_want) ^ set(flat_got)))
+        raise ValueError(f"{what} checkpoint {path!r} does not match the expected parameter "
+                         f"structure; differing entries: {missing[:4]}")
+    is_meta = lambda kp: jax.tree_util.keystr(kp[:1]) == "['meta']"
+    for kp in sorted(flat_want, key=lambda kp: not is_meta(kp)):
+        ref, got = flat_want[kp], flat_got[kp]
+        if is_meta(kp):
+            name = kp[-1].key  # a size by its field name
+            if np.shape(got) != () or int(got) != int(ref):
+                raise ValueError(f"{what} checkpoint {path!r} was written for another "
+                                 f"configuration: {name} is {got}, expected {ref}")
+        elif np.shape(got) != np.shape(ref):
+            raise ValueError(f"{what} checkpoint {path!r}: {jax.tree_util.keystr(kp)} has "
+                             f"shape {np.shape(got)}, expected {np.shape(ref)}")
+    leaves = [jnp.asarray(flat_got[k], jnp.asarray(flat_want[k]).dtype) for k in flat_want]
+    return jax.tree.unflatten(jax.tree.structure(want), leaves)

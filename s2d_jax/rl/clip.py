@@ -9,7 +9,6 @@ landmarks they show (:func:`make_clip_batch`), then frozen.
 from __future__ import annotations
 
 import functools
-import os
 import time
 from typing import Any
 
@@ -316,49 +315,19 @@ def _to_tree(params: ClipParams) -> dict:
 
 def save_clip(path: str, params: ClipParams) -> str:
     """Write ``params`` to the orbax checkpoint directory ``path`` (atomic, overwrites)."""
-    import orbax.checkpoint as ocp
+    from s2d_jax.rl import checkpoint
 
-    path = os.path.abspath(path)
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(path, _to_tree(params), force=True)
-        ckptr.wait_until_finished()
-    return path
+    return checkpoint.save_params(path, _to_tree(params))
 
 
 def load_clip(path: str, like: ClipParams) -> ClipParams:
     """Restore a checkpoint written by :func:`save_clip` into the structure of ``like``.
 
     Raises FileNotFoundError naming ``path`` if it is missing, ValueError naming it and
-    the first differing entry if the checkpoint was written for another configuration.
+    the first differing entry if the checkpoint was written for another configuration
+    (``checkpoint.load_params``).
     """
-    import orbax.checkpoint as ocp
+    from s2d_jax.rl import checkpoint
 
-    path = os.path.abspath(path)
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"CLIP checkpoint {path!r} does not exist")
-    with ocp.StandardCheckpointer() as ckptr:
-        try:
-            restored = ckptr.restore(path)
-        except Exception as err:  # noqa: BLE001 - re-raised with the path named
-            raise ValueError(f"CLIP checkpoint {path!r} could not be read: {err}") from None
-    want = _to_tree(like)
-    flat_want = dict(jax.tree_util.tree_flatten_with_path(want)[0])
-    flat_got = dict(jax.tree_util.tree_flatten_with_path(restored)[0])
-    if set(flat_want) != set(flat_got):
-        missing = sorted(map(jax.tree_util.keystr, set(flat_want) ^ set(flat_got)))
-        raise ValueError(f"CLIP checkpoint {path!r} does not match the expected parameter "
-                         f"structure; differing entries: {missing[:4]}")
-    order = sorted(flat_want, key=lambda kp: jax.tree_util.keystr(kp)[:8] != "['meta']")
-    for kp in order:  # the static sizes first: the clearest message
-        ref, got = flat_want[kp], flat_got[kp]
-        name = jax.tree_util.keystr(kp)
-        if np.ndim(ref) == 0 and (np.shape(got) != () or int(got) != int(ref)):
-            raise ValueError(f"CLIP checkpoint {path!r} was written for another configuration: "
-                             f"{name} is {got}, expected {ref}")
-        if np.shape(got) != np.shape(ref):
-            raise ValueError(f"CLIP checkpoint {path!r}: {name} has shape {np.shape(got)}, "
-                             f"expected {np.shape(ref)}")
-    leaves = jax.tree.map(lambda r, x: jnp.asarray(x, jnp.asarray(r).dtype),
-                          want, jax.tree.unflatten(jax.tree.structure(want),
-                                                   [flat_got[k] for k in flat_want]))
-    return like.replace(image=leaves["image"], text=leaves["text"])
+    got = checkpoint.load_params(path, _to_tree(like), "CLIP")
+    return like.replace(image=got["image"], text=got["text"])

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 
 import functools
-import os
 import time
 
 import chex
@@ -363,47 +362,26 @@ def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
 
 
 def _tree(params: det_lib.DetectorParams) -> dict:
-    sizes = {k: np.asarray(getattr(params, k), np.int32)
-             for k in ("width", "d_ground", "vocab_size")}
-    return {"det": params.det, "ground": params.ground, "sizes": sizes}
+    meta = {k: np.asarray(getattr(params, k), np.int32)
+            for k in ("width", "d_ground", "vocab_size")}
+    return {"det": params.det, "ground": params.ground, "meta": meta}
 
 
 def save_detector(path: str, params: det_lib.DetectorParams) -> str:
     """Write ``params`` to the orbax checkpoint directory ``path`` (atomic, overwrites)."""
-    import orbax.checkpoint as ocp
+    from s2d_jax.rl import checkpoint
 
-    path = os.path.abspath(path)
-    with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(path, _tree(params), force=True)
-        ckptr.wait_until_finished()
-    return path
+    return checkpoint.save_params(path, _tree(params))
 
 
 def load_detector(path: str, like: det_lib.DetectorParams) -> det_lib.DetectorParams:
     """Restore a :func:`save_detector` checkpoint into the structure of ``like``.
 
     Raises FileNotFoundError naming ``path`` if it is missing, ValueError naming it (and
-    the size that differs, where one does) if it was written for another configuration.
+    the size or entry that differs) if it was written for another configuration
+    (``checkpoint.load_params``).
     """
-    import orbax.checkpoint as ocp
+    from s2d_jax.rl import checkpoint
 
-    path = os.path.abspath(path)
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"detector checkpoint {path!r} does not exist")
-    want = _tree(like)
-    with ocp.StandardCheckpointer() as ckptr:
-        try:
-            sizes = ckptr.restore(path)["sizes"]
-        except Exception as err:  # noqa: BLE001 - re-raised with the path named
-            raise ValueError(f"detector checkpoint {path!r} could not be read: {err}") from None
-        for name, ref in want["sizes"].items():
-            if name not in sizes or int(sizes[name]) != int(ref):
-                raise ValueError(f"detector checkpoint {path!r} was written for another "
-                                 f"configuration: {name} is {sizes.get(name)}, expected {ref}")
-        try:
-            got = ckptr.restore(path, jax.tree.map(ocp.utils.to_shape_dtype_struct, want))
-        except Exception as err:  # noqa: BLE001 - structure or shape mismatch
-            raise ValueError(f"detector checkpoint {path!r} does not match the expected "
-                             f"parameters: {str(err).splitlines()[0]}") from None
-    got = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), got)
+    got = checkpoint.load_params(path, _tree(like), "detector")
     return like.replace(det=got["det"], ground=got["ground"])
