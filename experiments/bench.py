@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from s2d_jax.configs import GRPO_REPLAYS, CameraConfig, SceneConfig, preset
+from s2d_jax.configs import GRPO_REPLAYS, PERCEPTION_MODES, CameraConfig, SceneConfig, preset
 from s2d_jax.envs import actions, camera, scene, splits
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.encoders import DTYPES
@@ -89,7 +89,8 @@ def _config(args):
     model = dataclasses.replace(cfg.model, history=args.history, d_h=args.d_h,
                                 compute_dtype=args.dtype)
     clip_cfg = dataclasses.replace(cfg.clip, compute_dtype=args.clip_dtype or args.dtype)
-    return dataclasses.replace(cfg, env=env, model=model, clip=clip_cfg)
+    return dataclasses.replace(cfg, env=env, model=model, clip=clip_cfg,
+                               perception=args.perception or cfg.perception)
 
 
 # Jitted: run eagerly, vmapped route sampling dispatches (and compiles) primitive by
@@ -218,7 +219,7 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
     from jax.sharding import Mesh
 
     from s2d_jax.envs import language
-    from s2d_jax.rl import clip, rollout
+    from s2d_jax.rl import clip, detect, rollout
     from s2d_jax.rl.train import make_train
 
     mesh = None
@@ -234,7 +235,12 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
     cam = cfg.env.camera
     clip_params = clip.init_clip(key, cfg.clip, language.default_vocabulary().size,
                                  (cam.height, cam.width), cfg.env.task.max_tokens)
-    out = {}
+    # Learned perception runs the detector inside the rollout; its weights do not change the
+    # work (fixed K, fixed shapes), so a fresh initialisation times it.
+    det = (detect.init_params(key, cfg.env, cfg.detect) if cfg.perception == "learned"
+           else None)
+    env = trainer.env_for(det)[0]
+    out = {"perception": cfg.perception}
     agent_steps = g * m * t
     if "rollout" in which:
         episodes = rollout.repeat_episodes(
@@ -242,19 +248,19 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
 
         @jax.jit
         def fused_rollout(params, key):
-            state0 = jax.vmap(trainer.env.reset)(jax.random.split(key, g * m), episodes)
+            state0 = jax.vmap(env.reset)(jax.random.split(key, g * m), episodes)
             agent = rollout.policy_agent(trainer.policy, params, "sample")
-            return rollout.unroll(trainer.env, agent, state0, key, t).transitions.action
+            return rollout.unroll(env, agent, state0, key, t).transitions.action
         out["rollout_agent_steps_per_s"] = agent_steps / _time(fused_rollout, params, key,
                                                                repeats=repeats)
     knobs = trainer.grpo_knobs  # traced arguments of the GRPO step: reward weights, ε_c, β
     if "grpo" in which:
         best = _chained(lambda st, k: trainer.grpo_step(st, k, knobs),
-                        trainer.grpo_init(params, clip_params, key), key, repeats)
+                        trainer.grpo_init(params, clip_params, key, det), key, repeats)
         out["grpo_agent_steps_per_s"] = agent_steps / best
         out["grpo_iteration_s"] = best
         # The two phases apart (same sizes): the update's cost as a multiple of the rollout's.
-        st = trainer.grpo_init(params, clip_params, key)
+        st = trainer.grpo_init(params, clip_params, key, det)
         collect = jax.jit(trainer.grpo_collect)
         t_collect = _time(collect, st, key, knobs, repeats=repeats)
         roll = collect(st, key, knobs)
@@ -286,12 +292,12 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
         if profile:  # grpo_step donates its state: a fresh copy for each traced call
             from experiments.profile import profile_breakdown
             profile_breakdown("grpo", trainer.grpo_step,
-                              lambda: (trainer.grpo_init(params, clip_params, key), key, knobs),
-                              profile)
+                              lambda: (trainer.grpo_init(params, clip_params, key, det), key,
+                                       knobs), profile)
     if "unfused" in which:
         def unfused(st, k):  # PyTorch-style: one jitted call per time step, then the update
             return trainer.grpo_update(st, trainer.grpo_collect_loop(st, k, knobs), k, knobs)
-        best = _chained(unfused, trainer.grpo_init(params, clip_params, key), key, repeats)
+        best = _chained(unfused, trainer.grpo_init(params, clip_params, key, det), key, repeats)
         out["unfused_agent_steps_per_s"] = agent_steps / best
         out["unfused_iteration_s"] = best
     return out
@@ -315,6 +321,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.add_argument("--preset", default="quick")
+    p.add_argument("--perception", default=None, choices=PERCEPTION_MODES,
+                   help="learned (detector in the rollout) or oracle (default: the preset's)")
     p.add_argument("--batch", type=int, default=1024, help="envs for render/env/policy")
     p.add_argument("--mjx-batch", type=int, default=None)
     p.add_argument("--steps", type=int, default=10, help="scan length of the timed loops")

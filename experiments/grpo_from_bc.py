@@ -87,20 +87,24 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
     from s2d_jax.envs import splits as env_splits
     from s2d_jax.envs.metrics import summarize
     from s2d_jax.experiment import stage_keys
-    from s2d_jax.rl import clip
+    from s2d_jax.rl import clip, detect
     from s2d_jax.rl.checkpoint import stage_checkpointer
     from s2d_jax.rl.grpo_step import grpo_knobs
 
     # The main job's keys: the same GRPO and evaluation streams.
-    _, k_init, k_bc, k_grpo, k_eval = stage_keys(cfg.seed)
+    _, k_init, k_bc, k_grpo, k_eval, _ = stage_keys(cfg.seed)
     params0 = trainer.init_params(k_init)
+    det = None  # the run's frozen detector (learned perception)
+    if cfg.perception == "learned":
+        det_like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
+        det, _ = stage_checkpointer(run_dir, "detect", saved_json).restore(det_like)
     bc_state, _ = stage_checkpointer(run_dir, "bc", saved_json).restore(
-        trainer.bc_init(params0, k_bc))
+        trainer.bc_init(params0, k_bc, det))
     cam = cfg.env.camera
     like = clip.init_clip(jax.random.PRNGKey(0), cfg.clip, language.default_vocabulary().size,
                           (cam.height, cam.width), cfg.env.task.max_tokens)
     clip_params, _ = stage_checkpointer(run_dir, "clip", saved_json).restore(like)
-    state = trainer.grpo_init(bc_state.params, clip_params, k_grpo)
+    state = trainer.grpo_init(bc_state.params, clip_params, k_grpo, det)
     knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c and β (traced)
     t0, hist = time.time(), []
     for i in range(cfg.grpo.iterations):
@@ -110,9 +114,10 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
     for split in splits:
         eps = env_splits.make_split(split, episodes or cfg.eval.episodes, cfg.env)
         k = jax.random.fold_in(k_eval, env_splits.SPLITS.index(split))
-        rec["eval"][split] = summarize(jax.device_get(trainer.evaluate(state.params, eps, k)))
+        rec["eval"][split] = summarize(jax.device_get(
+            trainer.evaluate(state.params, eps, k, None, det)))
         rec["bc_eval"][split] = summarize(jax.device_get(
-            trainer.evaluate(bc_state.params, eps, k)))
+            trainer.evaluate(bc_state.params, eps, k, None, det)))
     keys = [k for k in hist[0] if k.startswith(("reward/", "train/episode_len", "train/sr",
                                                  "train/stop_in_goal", "train/return"))]
     rec["grpo_mean"] = {k: float(np.mean([h[k] for h in hist])) for k in keys}

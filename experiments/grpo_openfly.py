@@ -1,7 +1,7 @@
 """Main job: image–text encoder → behaviour cloning → GRPO → evaluation (OpenFly protocol).
 
     python -m experiments.grpo_openfly [--preset quick|full] [--run-dir DIR] [--seed N]
-        [--set key=value ...] [--resume] [--stages clip,bc,grpo,eval]
+        [--set key=value ...] [--resume] [--stages clip,detect,bc,grpo,eval]
 
 With no options it runs the ``quick`` preset (about 11 minutes on a 2-core CPU, by its speed).
 """
@@ -62,8 +62,8 @@ def parse_args(argv=None):
                    help="override one config field (repeatable)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its last checkpoints")
-    p.add_argument("--stages", default="clip,bc,grpo,eval",
-                   help="comma-separated subset of clip,bc,grpo,eval (default: all)")
+    p.add_argument("--stages", default="clip,detect,bc,grpo,eval",
+                   help="comma-separated subset of clip,detect,bc,grpo,eval (default: all)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.add_argument("--precompile", default="auto", choices=("auto", "on", "off"),
                    help="compile the BC and GRPO steps and the evaluation rollouts in a "

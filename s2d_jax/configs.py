@@ -43,6 +43,7 @@ SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/sp
 COMPUTE_DTYPES = ("float32", "bfloat16")  # models.encoders.DTYPES maps them to jnp dtypes
 GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored_logits
 SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward
+PERCEPTION_MODES = ("learned", "oracle")  # see TrainConfig.perception
 GRAVITY = 9.81  # m/s²
 
 
@@ -484,12 +485,18 @@ class TrainConfig:
     # λ_s (cos_{t+1} − cos_t), so its episode sum telescopes to λ_s (cos_T − cos_1) and
     # hovering earns nothing; "absolute" pays λ_s cos_{t+1} every step, as the equation reads.
     semantic_reward: str = "delta"
+    # Where the policy's proposals and grounding Γ come from (s2d_jax/rl/perception.py):
+    # "learned" runs the detector and grounding head the 'detect' stage trains on the
+    # rendered RGB inside the rollout; "oracle" takes the simulator's exact labels (the
+    # upper bound: Γ then even knows which instances the route uses).
+    perception: str = "learned"
 
     def __post_init__(self):
         _require(isinstance(self.seed, numbers.Integral), "TrainConfig.seed", "an int",
                  self.seed)
         _at_least(self, "reward_window log_every eval_every checkpoint_every", 1)
         _one_of(self.semantic_reward, SEMANTIC_REWARDS, "TrainConfig.semantic_reward")
+        _one_of(self.perception, PERCEPTION_MODES, "TrainConfig.perception")
         check_reward_params(self.reward)
         check_model_env(self.model, fov_deg=self.env.camera.fov_deg,
                         m_max=self.env.perception.m_max)

@@ -1,4 +1,5 @@
-"""The main job's stages: image–text encoder, behaviour cloning, GRPO, evaluation.
+"""The main job's stages: image–text encoder, learned perception, behaviour cloning, GRPO,
+evaluation.
 
 ``run(config, run_dir, stages, resume)`` is what ``python -m
 experiments.grpo_openfly`` calls. Every stage derives its per-step keys as
@@ -30,13 +31,14 @@ from s2d_jax.configs import TrainConfig, to_dict
 from s2d_jax.envs import language, splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
-from s2d_jax.rl import clip, rollout
+from s2d_jax.rl import clip, detect, detect_eval, rollout
 from s2d_jax.rl.checkpoint import restore_latest, stage_checkpointer
 from s2d_jax.rl.grpo_step import grpo_knobs
 from s2d_jax.rl.loop import cadence, train_loop
 from s2d_jax.rl.train import make_train, static_config
 
-STAGES = ("clip", "bc", "grpo", "eval")
+STAGES = ("clip", "detect", "bc", "grpo", "eval")
+NEEDS_PERCEPTION = ("bc", "grpo", "eval")  # stages whose policy acts on perception
 BASELINES = rollout.BASELINE_NAMES + ("bc",)
 
 
@@ -122,9 +124,10 @@ class Precompiler:
 
 
 def stage_keys(seed: int) -> tuple:
-    """The run's root keys (clip, init, bc, grpo, eval): fold_in(PRNGKey(seed), i)."""
+    """The run's root keys (clip, init, bc, grpo, eval, detect): fold_in(PRNGKey(seed), i)
+    (detect's is the last, so adding the stage left the other keys as they were)."""
     root = jax.random.PRNGKey(seed)
-    return tuple(jax.random.fold_in(root, i) for i in range(5))
+    return tuple(jax.random.fold_in(root, i) for i in range(6))
 
 
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
@@ -157,28 +160,32 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         json.dump(cfg_json, f, indent=2, default=float)
     cfg_json = json.loads(json.dumps(cfg_json, default=float))
     logger = RunLogger(run_dir, resume)
-    k_clip, k_init, k_bc, k_grpo, k_eval = stage_keys(config.seed)
+    k_clip, k_init, k_bc, k_grpo, k_eval, k_det = stage_keys(config.seed)
     trainer = make_train(config) if trainer is None else trainer
     env_cfg = config.env
-    ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:3]}
+    ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:4]}
     val_small = splits.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
     cam = env_cfg.camera
     clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
                                language.default_vocabulary().size, (cam.height, cam.width),
                                env_cfg.task.max_tokens)
     params0 = trainer.init_params(k_init)
+    # The detector's shapes (learned perception), or None with oracle perception.
+    det_like = (detect.init_params(jax.random.PRNGKey(0), env_cfg, config.detect)
+                if config.perception == "learned" else None)
     pre = Precompiler(precompile)
     try:
-        _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, val_small,
-                         (k_bc, k_grpo, k_eval))
+        _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, det_like,
+                         val_small, (k_bc, k_grpo, k_eval))
         return _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre,
-                           val_small, clip_like, params0, (k_clip, k_bc, k_grpo, k_eval))
+                           val_small, clip_like, det_like, params0,
+                           (k_clip, k_det, k_bc, k_grpo, k_eval))
     finally:
         pre.close()
 
 
 def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, clip_like,
-                     val_small, keys) -> None:
+                     det_like, val_small, keys) -> None:
     """Queue, in the order the stages need them, the steps the run will call."""
     k_bc, k_grpo, k_eval = keys
     knobs = grpo_knobs(config)
@@ -187,12 +194,14 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
                                                                        config.grpo.iterations)
     if bc_left:
         pre.submit("bc", trainer.bc_step,
-                   lambda: (trainer.bc_init(params0, k_bc), jax.random.fold_in(k_bc, 0)))
+                   lambda: (trainer.bc_init(params0, k_bc, det_like),
+                            jax.random.fold_in(k_bc, 0)))
     if bc_left or grpo_left:
-        pre.submit("quick_eval", trainer.evaluate_rollout, lambda: (params0, val_small, k_eval))
+        pre.submit("quick_eval", trainer.evaluate_rollout,
+                   lambda: (params0, val_small, k_eval, det_like))
     if grpo_left:
         pre.submit("grpo", trainer.grpo_step,
-                   lambda: (trainer.grpo_init(params0, clip_like, k_grpo),
+                   lambda: (trainer.grpo_init(params0, clip_like, k_grpo, det_like),
                             jax.random.fold_in(k_grpo, 0), knobs))
     if "eval" in stages and config.eval.splits:
         split = config.eval.splits[0]
@@ -202,13 +211,14 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
             return (splits.make_split(split, config.eval.episodes, config.env),
                     jax.random.fold_in(k_eval, splits.SPLITS.index(split)))
 
-        pre.submit("eval", trainer.evaluate_rollout, lambda: (params0, *eval_args()))
+        pre.submit("eval", trainer.evaluate_rollout,
+                   lambda: (params0, *eval_args(), det_like))
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
 
 
 def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, val_small,
-                clip_like, params0, keys) -> dict:
-    k_clip, k_bc, k_grpo, k_eval = keys
+                clip_like, det_like, params0, keys) -> dict:
+    k_clip, k_det, k_bc, k_grpo, k_eval = keys
     env_cfg = config.env
 
     clock = {"start": time.time()}
@@ -216,10 +226,6 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     def lap(stage):  # wall time of each stage, compilation the thread did not hide included
         now = time.time()
         clock[stage], clock["start"] = now - clock["start"], now
-
-    def quick_eval(params):
-        pre.wait("quick_eval")
-        return summarize(jax.device_get(trainer.evaluate_rollout(params, val_small, k_eval)[0]))
 
     # ---- stage: frozen image–text encoder ψ_I, ψ_T
     if ckpts["clip"].latest_step() is not None:
@@ -240,6 +246,16 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
         clip_params = clip_like
     lap("clip")
 
+    # ---- stage: learned perception, the detector and grounding head (frozen afterwards)
+    det_params = train_perception(config, stages, progress, logger, ckpts["detect"], det_like,
+                                  k_det)
+    lap("detect")
+
+    def quick_eval(params):
+        pre.wait("quick_eval")
+        per = trainer.evaluate_rollout(params, val_small, k_eval, det_params)[0]
+        return summarize(jax.device_get(per))
+
     def train_stage(stage, step_fn, like, key, total, show):
         """Restore the stage's latest checkpoint (its later metrics are replayed) and run
         the iterations left."""
@@ -255,7 +271,8 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
                           progress=progress)
 
     # ---- stage 1: behaviour cloning
-    bc_state = train_stage("bc", trainer.bc_step, trainer.bc_init(params0, k_bc), k_bc,
+    bc_state = train_stage("bc", trainer.bc_step, trainer.bc_init(params0, k_bc, det_params),
+                           k_bc,
                            config.bc.steps, ("bc/loss", "bc/accuracy", "eval/sr"))
     bc_params = bc_state.params
     lap("bc")
@@ -263,7 +280,8 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     # ---- stage 2: GRPO (the configured knobs: traced arguments of the compiled step)
     knobs = grpo_knobs(config)
     grpo_state = train_stage("grpo", lambda s, k: trainer.grpo_step(s, k, knobs),
-                             trainer.grpo_init(bc_params, clip_params, k_grpo), k_grpo,
+                             trainer.grpo_init(bc_params, clip_params, k_grpo, det_params),
+                             k_grpo,
                              config.grpo.iterations, ("train/return", "grpo/kl", "eval/sr"))
     params = grpo_state.params
     lap("grpo")
@@ -272,7 +290,14 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     if "eval" in stages:
         pre.wait("eval")
         pre.wait("baselines")
-        results, rollouts = evaluate_all(trainer, config, params, bc_params, k_eval, progress)
+        results, rollouts = evaluate_all(trainer, config, params, bc_params, k_eval, progress,
+                                         det_params)
+        # Which perception the rows were measured with, and the detector's held-out quality.
+        det_hist = logger.history.get("detect", {})
+        results["perception"] = dict(
+            {"mode": config.perception},
+            **{k.split("/", 1)[1]: v[-1][1] for k, v in det_hist.items()
+               if k.startswith("detect/") and not k.endswith("_s")})
         with open(os.path.join(run_dir, "results.json"), "w") as f:
             json.dump(results, f, indent=2)
         with open(os.path.join(run_dir, "results.md"), "w") as f:
@@ -288,18 +313,62 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     return results
 
 
-def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True) -> dict:
-    """Policy rows per split plus baseline rows, as DESIGN.md §7 lays out."""
+def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_like, key):
+    """The ``detect`` stage: the learned detector's parameters (restored when checkpointed,
+    else trained when this call runs the stage or one that acts on perception, as the
+    encoder is for GRPO), or None with oracle perception.
+
+    Training is one call of :func:`s2d_jax.rl.detect.train_detector` from the stage key, so
+    a run killed inside the stage retrains it to the same parameters on resume. Logged at
+    the stage's last step: the training losses (``detect/loss`` …) and the held-out
+    quality on val_unseen views (``detect/ap50``, ``detect/map50``, ``detect/recall``,
+    ``detect/precision``,
+    ``detect/cat_acc``, ``detect/col_acc``, ``detect/ground_recall``,
+    ``detect/ground_precision``).
+    """
+    if det_like is None:
+        return None
+    if ckpt.latest_step() is not None:
+        return ckpt.restore(det_like)[0]
+    if "detect" not in stages and not any(s in stages for s in NEEDS_PERCEPTION):
+        return det_like  # no stage of this call acts on perception
+    d_cfg = config.detect
+    bar = tqdm(total=d_cfg.steps, desc="detect", disable=not progress)
+
+    def show(step, m):
+        bar.update(step - bar.n)
+        bar.set_postfix(loss=f"{m['detect/loss']:.3f}")
+
+    params, dm = detect.train_detector(key, config.env, d_cfg, show)
+    bar.close()
+    quality = detect_eval.evaluate_detector(params, key, config.env, d_cfg,
+                                       episodes=min(32, config.eval.episodes), views=4)
+    dm.update({k.replace("det/", "detect/").replace("ground/", "detect/ground_"): v
+               for k, v in quality.items()})
+    if progress:
+        print(f"detect: loss {dm['detect/loss']:.3f}; val_unseen AP@0.5 "
+              f"{dm['detect/ap50']:.2f}, recall {dm['detect/recall']:.2f}, precision "
+              f"{dm['detect/precision']:.2f}, category {dm['detect/cat_acc']:.2f}, grounding "
+              f"recall {dm['detect/ground_recall']:.2f}")
+    logger.log("detect", d_cfg.steps, dm)
+    ckpt.save(d_cfg.steps, params)
+    return params
+
+
+def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True,
+                 perception=None) -> dict:
+    """Policy rows per split plus baseline rows, as DESIGN.md §7 lays out; ``perception``:
+    the learned detector's parameters (None with oracle perception)."""
     results: dict = {"baselines": {b: {} for b in BASELINES}}
     rollouts = {}
     for split in tqdm(list(config.eval.splits), desc="eval", disable=not progress):
         episodes = splits.make_split(split, config.eval.episodes, config.env)
         k = jax.random.fold_in(key, splits.SPLITS.index(split))
-        per, roll = trainer.evaluate_rollout(params, episodes, k)
+        per, roll = trainer.evaluate_rollout(params, episodes, k, perception)
         rollouts[split] = (episodes, per, roll)
         results[split] = summarize(jax.device_get(per))
         results["baselines"]["bc"][split] = summarize(
-            jax.device_get(trainer.evaluate_rollout(bc_params, episodes, k)[0]))
+            jax.device_get(trainer.evaluate_rollout(bc_params, episodes, k, perception)[0]))
         for name, per_b in jax.device_get(trainer.evaluate_baselines(episodes, k)).items():
             results["baselines"][name][split] = summarize(per_b)
     return results, rollouts
@@ -308,7 +377,11 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
 def results_markdown(results: dict, config: TrainConfig) -> str:
     cols = ("ne", "sr", "osr", "spl", "spl_clipped")
     names = {"spl_clipped": "SPLc"}
-    lines = [f"# Results ({config.env.protocol} protocol)", "",
+    per = results.get("perception", {"mode": config.perception})
+    seen = (f"learned perception (detector val_unseen AP@0.5 {per['ap50']:.2f}, grounding "
+            f"recall {per['ground_recall']:.2f})" if "ap50" in per else
+            f"{per['mode']} perception")
+    lines = [f"# Results ({config.env.protocol} protocol, {seen})", "",
              "NE in metres; SR, OSR, SPL in percent. SPL is OpenFly's own formula (not "
              "clipped; it can exceed 100 when an agent stops inside the success radius short "
              "of the straight-line distance); SPLc is the standard SPL of Anderson et al. "

@@ -57,6 +57,32 @@ def smoke_config():
     return apply_overrides(preset("smoke"), SMOKE_OVERRIDES)
 
 
+# The detector of the smoke preset's architecture (16x16 views), trained longer than the
+# preset's 10 steps so that it detects: tests/test_detector.py measures it, the trainer
+# tests run learned perception with it (every preset's default).
+SMOKE_DETECT_TRAINING = {"steps": 200, "batch": 16, "lr": 1e-2, "episodes": 16}
+
+
+@pytest.fixture(scope="session")
+def smoke_detector_config(smoke_config):
+    import dataclasses
+
+    return dataclasses.replace(smoke_config.detect, **SMOKE_DETECT_TRAINING)
+
+
+@pytest.fixture(scope="session")
+def smoke_detector_run(smoke_config, smoke_detector_config):
+    """(params, training metrics) of the smoke-sized detector trained from PRNGKey(0)."""
+    from s2d_jax.rl import detect
+
+    return detect.train_detector(jax.random.PRNGKey(0), smoke_config.env, smoke_detector_config)
+
+
+@pytest.fixture(scope="session")
+def smoke_detector(smoke_detector_run):
+    return smoke_detector_run[0]
+
+
 @pytest.fixture(scope="session")
 def smoke_trainer(smoke_config):
     from s2d_jax.rl.train import make_train

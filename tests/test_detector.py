@@ -13,7 +13,7 @@ from s2d_jax.configs import DetectConfig, NoiseParams
 from s2d_jax import interface as semantics
 from s2d_jax.envs import camera, perception, splits
 from s2d_jax.models import detector as det
-from s2d_jax.rl import detect
+from s2d_jax.rl import detect, detect_eval
 
 ENV = configs.preset("smoke").env  # 16x16 views: a 4x4 head grid
 PCFG = ENV.perception
@@ -119,14 +119,34 @@ def test_targets_hand():
 def test_box_iou_and_matching():
     a = jnp.array([[0, 0, 4, 4], [10, 10, 12, 12], [0, 0, 4, 4]])
     b = jnp.array([[0, 0, 4, 2], [0, 0, 4, 4], [10, 10, 12, 13]])
-    iou = detect.box_iou(a, b)
+    iou = detect_eval.box_iou(a, b)
     np.testing.assert_allclose(iou[0], [0.5, 1.0, 0.0])
     np.testing.assert_allclose(iou[1, 2], 4 / 6)
     # greedy: (0 -> 1) first (IoU 1), then (1 -> 2) (2/3), then row 2 takes gt 0 (0.5)
-    m = jax.jit(detect.match_boxes)(a, jnp.array([1, 1, 1], bool), b, jnp.array([1, 1, 1], bool))
+    ok3 = jnp.array([1, 1, 1], bool)
+    m = jax.jit(detect_eval.match_boxes)(a, ok3, b, ok3)
     np.testing.assert_array_equal(m, [1, 2, 0])
-    m = detect.match_boxes(a, jnp.array([1, 1, 0], bool), b, jnp.array([1, 0, 1], bool))
+    m = detect_eval.match_boxes(a, jnp.array([1, 1, 0], bool), b, jnp.array([1, 0, 1], bool))
     np.testing.assert_array_equal(m, [0, 2, -1])  # gt 1 is invalid: row 0 takes gt 0 (0.5)
+
+
+def test_score_order_matching_and_average_precision_by_hand():
+    # Rows in descending score. Row 0 takes gt 1 (IoU 1 > 0.5); row 1 (IoU 2/3 with gt 2)
+    # takes gt 2; row 2 overlaps gt 1 fully but gt 1 is taken, and gt 0 only at 0.5:
+    # it takes gt 0. With gt 0 invalid, row 2 is a false positive.
+    a = jnp.array([[0, 0, 4, 4], [10, 10, 12, 12], [0, 0, 4, 4]])
+    b = jnp.array([[0, 0, 4, 2], [0, 0, 4, 4], [10, 10, 12, 13]])
+    ok3 = jnp.array([1, 1, 1], bool)
+    np.testing.assert_array_equal(detect_eval.match_in_score_order(a, ok3, b, ok3), [1, 2, 0])
+    np.testing.assert_array_equal(
+        detect_eval.match_in_score_order(a, ok3, b, jnp.array([0, 1, 1], bool)), [1, 2, -1])
+    # AP: scores 0.9 (TP), 0.8 (FP), 0.7 (TP), 0.1 (FP); 3 ground-truth objects.
+    # recall 1/3, 1/3, 2/3, 2/3; precision 1, 1/2, 2/3, 1/2; monotone from the right:
+    # 1, 2/3, 2/3, 1/2. AP = (1/3)·1 + 0 + (1/3)·(2/3) + 0 = 5/9.
+    ap = detect_eval.average_precision([0.8, 0.9, 0.1, 0.7], [0, 1, 0, 1], 3)
+    np.testing.assert_allclose(ap, 5 / 9)
+    assert detect_eval.average_precision([0.5], [1], 0) == 0.0
+    np.testing.assert_allclose(detect_eval.average_precision([0.3, 0.2], [1, 1], 2), 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -168,21 +188,26 @@ def test_perceive_interface(views, random_params):
 
 
 @pytest.fixture(scope="module")
-def trained():
-    return detect.train_detector(jax.random.PRNGKey(0), ENV, DCFG)
+def trained(smoke_detector_run, smoke_detector_config):
+    # The session's smoke-sized detector (tests/conftest.py): the trainer tests run with it.
+    assert dataclasses.replace(smoke_detector_config, score_threshold=DCFG.score_threshold,
+                               grounding_threshold=DCFG.grounding_threshold) == DCFG
+    return smoke_detector_run
 
 
 def test_training_learns(trained, random_params):
     params, m = trained
     assert m["detect/loss"] < 0.7 * m["detect/loss_first"], m
     key = jax.random.PRNGKey(11)
-    ev = detect.evaluate_detector(params, key, ENV, DCFG, episodes=16, views=4)
+    ev = detect_eval.evaluate_detector(params, key, ENV, DCFG, episodes=16, views=4)
     # chance: the untrained detector with every one of its K peaks kept
     chance_cfg = dataclasses.replace(DCFG, score_threshold=1e-6)
-    ev0 = detect.evaluate_detector(random_params, key, ENV, chance_cfg, episodes=16, views=4)
+    ev0 = detect_eval.evaluate_detector(random_params, key, ENV, chance_cfg, episodes=16, views=4)
     assert ev["det/gt"] == ev0["det/gt"] > 20, (ev, ev0)
     assert ev["det/recall"] > max(3 * ev0["det/recall"], 0.05), (ev, ev0)
     assert ev["det/precision"] > max(3 * ev0["det/precision"], 0.05), (ev, ev0)
+    assert ev["det/ap50"] > max(3 * ev0["det/ap50"], 0.05), (ev, ev0)
+    assert 0.0 <= ev["det/map50"] <= 1.0
 
 
 def test_save_load(trained, tmp_path):

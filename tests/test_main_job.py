@@ -67,7 +67,7 @@ def test_smoke_run_writes_every_output(full_run):
                  "plots/birdseye_val_unseen.png", "plots/frames_dta.png"):
         assert os.path.getsize(os.path.join(run_dir, name)) > 0, name
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(os.path.join(run_dir, "tb")))
-    for stage in ("clip", "bc", "grpo"):
+    for stage in ("clip", "detect", "bc", "grpo"):
         assert os.listdir(os.path.join(run_dir, "ckpt", stage)), stage
     with open(os.path.join(run_dir, "results.json")) as f:
         saved = json.load(f)
@@ -75,13 +75,15 @@ def test_smoke_run_writes_every_output(full_run):
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         recs = [json.loads(line) for line in f]
     stages = {r["stage"] for r in recs}
-    assert {"clip", "bc", "grpo"} <= stages
+    assert {"clip", "detect", "bc", "grpo"} <= stages
+    (det,) = [r for r in recs if r["stage"] == "detect"]  # the detector's losses and quality
+    assert det["detect/loss"] < det["detect/loss_first"] and "detect/ap50" in det, det
     grpo = [r for r in recs if r["stage"] == "grpo"]
     for key in ("reward/progress", "reward/goal", "reward/semantic", "reward/path", "grpo/kl",
                 "train/return", "eval/sr"):
         assert key in grpo[-1], key
     (times,) = [r for r in recs if r["stage"] == "time"]  # stage wall times, one record
-    assert all(times[f"time/{s}_s"] > 0.0 for s in ("clip", "bc", "grpo", "eval"))
+    assert all(times[f"time/{s}_s"] > 0.0 for s in ("clip", "detect", "bc", "grpo", "eval"))
     with open(os.path.join(run_dir, "config.json")) as f:
         assert json.load(f)["bc"]["steps"] == 4
 
@@ -91,7 +93,13 @@ def test_smoke_results_are_what_the_configuration_implies(full_run, config):
     rows are known in advance from the episodes alone."""
     saved = full_run[1]
     splits = set(config.eval.splits)
-    assert splits == {"val_unseen"} and set(saved) == splits | {"baselines"}
+    assert splits == {"val_unseen"} and set(saved) == splits | {"baselines", "perception"}
+    # The rows were measured with learned perception (every preset's default); the detector's
+    # held-out quality travels with them.
+    per = saved["perception"]
+    assert per["mode"] == "learned"
+    for k in ("ap50", "map50", "recall", "precision", "ground_recall", "ground_precision"):
+        assert 0.0 <= per[k] <= 1.0, (k, per)
     assert set(saved["baselines"]) == set(BASELINES)
     rows = [saved[s] for s in splits] + [saved["baselines"][b][s] for b in BASELINES
                                          for s in splits]

@@ -24,7 +24,7 @@ from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
 # trainer (conftest.py), so these tests reuse the steps the main-job run compiled.
 CFG = apply_overrides(preset("smoke"), {"eval.splits": "val_unseen"})
 BC_STEPS = 200  # more than the preset's: the tests drive bc_step themselves
-N_EVAL = 48  # evaluated in chunks of eval.episodes (the compiled batch size)
+N_EVAL = 96  # evaluated in chunks of eval.episodes (the compiled batch size)
 KNOBS = grpo_knobs(CFG)  # the configured reward weights, ε_c and β: the GRPO step's argument
 
 
@@ -48,10 +48,11 @@ def val_unseen():
 
 
 @pytest.fixture(scope="module")
-def bc_run(trainer):
-    """BC for BC_STEPS steps; returns (initial params, final state, losses)."""
+def bc_run(trainer, smoke_detector):
+    """BC for BC_STEPS steps (learned perception: the session's smoke detector, frozen in
+    the state); returns (initial params, final state, losses)."""
     params0 = trainer.init_params(jax.random.PRNGKey(0))
-    state = trainer.bc_init(params0, jax.random.PRNGKey(1))
+    state = trainer.bc_init(params0, jax.random.PRNGKey(1), smoke_detector)
     losses = []
     for i in range(BC_STEPS):
         state, m = trainer.bc_step(state, jax.random.fold_in(jax.random.PRNGKey(2), i))
@@ -68,20 +69,23 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     n = CFG.eval.episodes
     chunks = [jax.tree.map(lambda x, i=i: x[i:i + n], val_unseen) for i in range(0, N_EVAL, n)]
     cat = lambda outs: {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
-    bc = summarize(cat([jax.device_get(trainer.evaluate_rollout(state.params, c, key)[0])
-                        for c in chunks]))
+    evaluate = lambda c: trainer.evaluate_rollout(state.params, c, key, state.perception)[0]
+    bc = summarize(cat([jax.device_get(evaluate(c)) for c in chunks]))
     rand = summarize(cat([jax.device_get(trainer.evaluate_baselines(c, key))["random"]
                           for c in chunks]))
     # Random succeeds on about 1% of openfly episodes (it must stop within 20 m by chance):
-    # P(>= 5 of 48) at p = 0.01 is about 1e-4. The cloned policy must reach 5 of 48 and at
-    # least 3x the random policy on the same episodes.
-    assert bc["sr"] >= max(3 * rand["sr"], 100 * 5 / N_EVAL), (bc, rand)
+    # P(>= 6 of 96) at p = 0.01 is Σ_{k>=6} Poisson(k; 0.96) ≈ 5e-4. The cloned policy must
+    # reach 6 of 96 and at least 3x the random policy on the same episodes. (With learned
+    # perception at 16x16 the smoke policy reaches about 8 %; with the oracle's exact
+    # labels it passed 5 of 48: docs/RESULTS.md.)
+    assert bc["sr"] >= max(3 * rand["sr"], 100 * 6 / N_EVAL), (bc, rand)
     assert trainer.traces["evaluate_rollout"] == 1
 
 
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     _, bc_state, _ = bc_run
-    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4))
+    state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4),
+                               bc_state.perception)
     for i in range(2):
         state, m = trainer.grpo_step(state, jax.random.PRNGKey(10 + i), KNOBS)
     assert trainer.traces["grpo_step"] == 1, "grpo_step retraced"
@@ -120,7 +124,8 @@ def fused_collect(trainer):
 @pytest.fixture(scope="module")
 def grpo_batch(trainer, bc_run, clip_params, fused_collect):
     """A GRPO state at the BC parameters and one fused rollout of it (2 groups × 2)."""
-    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    state = trainer.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4),
+                               bc_run[1].perception)
     key = jax.random.PRNGKey(31)
     return state, key, fused_collect(state, key)
 
@@ -191,7 +196,8 @@ def test_stored_replay_step_has_the_recurrent_signature(trainer, bc_run, clip_pa
     on 2 cores; its numerics are tested at the policy level, in tests/test_policy.py.)"""
     stored = make_train(dataclasses.replace(CFG, grpo=dataclasses.replace(CFG.grpo,
                                                                           replay="stored")))
-    state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4))
+    state = stored.grpo_init(bc_run[1].params, clip_params, jax.random.PRNGKey(4),
+                              bc_run[1].perception)
     key = jax.random.PRNGKey(21)
     chex.assert_trees_all_equal_shapes_and_dtypes(
         jax.eval_shape(stored.grpo_step, state, key, KNOBS),
@@ -233,17 +239,48 @@ def _expected_reward_terms(tr, d_start, p, w):
             (("progress", progress), ("goal", goal), ("deviation", deviation))}
 
 
-def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fused_collect):
+def _recorded_terms(roll):
+    """(transitions on the host, the reward terms by hand from the recorded distances)."""
+    fused = jax.device_get(roll.transitions)
+    # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
+    goal = np.asarray(batch_env.outcome(roll.final_state).episodes.goal, np.float64)  # [B, 3]
+    d_start = np.linalg.norm(np.asarray(roll.start_pose)[:, :3] - goal, axis=-1)
+    d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
+    np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
+    return fused, _expected_reward_terms(fused, d_start, CFG.reward, CFG.reward_window)
+
+
+def _covers_every_term(fused, want) -> bool:
+    """A STOP inside the radius (once), a deviation streak, progress of both signs, an
+    episode that ended before the horizon, and revisit and semantic terms that pay."""
+    return bool(want["goal"].sum() == CFG.reward.lam_g and (want["deviation"] < 0).any()
+                and (want["progress"] > 0).any() and (want["progress"] < 0).any()
+                and not fused.mask.all() and (fused.extras["revisit"] != 0).any()
+                and (fused.extras["semantic"] != 0).any())
+
+
+@pytest.fixture(scope="module")
+def covering(grpo_batch, fused_collect):
+    """(key, rollout, host transitions, terms by hand) of the first key of 38, 39, ... whose
+    GRPO batch has one STOP inside the radius, a deviation streak, progress of both signs
+    and an early end: the tests below need every term to pay. Which key that is follows
+    the policy and the CPU's float order; what the tests assert holds for every key."""
+    state = grpo_batch[0]
+    for i in range(38, 38 + 40):
+        key = jax.random.PRNGKey(i)
+        roll = fused_collect(state, key)
+        fused, want = _recorded_terms(roll)
+        if _covers_every_term(fused, want):
+            return key, roll, fused, want
+    raise AssertionError("no key of 38..77 gives a batch in which every reward term pays")
+
+
+def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, covering):
     """The bench's unfused loop (one jitted call per time step from Python) must be the same
     work as the fused rollout inside grpo_step: same actions, logits and reward terms; and
-    the reward terms are those of the recorded distances (checked here in numpy). Key 38
-    draws a batch with one STOP inside the radius, a deviation streak and progress of both
-    signs (found by trying keys on the development machine; another CPU's float order may
-    need another key for the coverage assertion below, not for the equalities)."""
+    the reward terms are those of the recorded distances (checked here in numpy)."""
     state, _, _ = grpo_batch
-    key = jax.random.PRNGKey(38)
-    fused_roll = fused_collect(state, key)
-    fused = jax.device_get(fused_roll.transitions)
+    key, _, fused, want = covering
     loop = jax.device_get(trainer.grpo_collect_loop(state, key, KNOBS).transitions)
     t = CFG.grpo.horizon or CFG.env.max_steps
     b = CFG.grpo.episodes_per_iter * CFG.grpo.group_size
@@ -254,20 +291,8 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, fu
     np.testing.assert_allclose(loop.aux["ref_logits"], fused.aux["ref_logits"], atol=1e-4)
     for name, v in fused.extras.items():
         np.testing.assert_allclose(loop.extras[name], v, atol=1e-4, err_msg=name)
-    # Distances by hand (openfly: 3-D) from the start pose, the goal and the recorded poses.
-    goal = np.asarray(batch_env.outcome(fused_roll.final_state).episodes.goal,
-                      np.float64)  # [B, 3]
-    d_start = np.linalg.norm(np.asarray(fused_roll.start_pose)[:, :3] - goal, axis=-1)
-    d_next = np.linalg.norm(np.asarray(fused.pose)[..., :3] - goal, axis=-1)  # [T, B]
-    np.testing.assert_allclose(fused.dist, d_next, rtol=1e-5, atol=1e-4)
-    want = _expected_reward_terms(fused, d_start, CFG.reward, CFG.reward_window)
     for name, v in want.items():
         np.testing.assert_allclose(fused.extras[name], v, atol=1e-5, err_msg=name)
-    # The batch exercises every term: a STOP inside the radius, a deviation streak, progress
-    # (and the trajectory with the STOP ends there: masked afterwards).
-    assert want["goal"].sum() == CFG.reward.lam_g and (want["deviation"] < 0).any()
-    assert (want["progress"] > 0).any() and (want["progress"] < 0).any()
-    assert not fused.mask.all()
     np.testing.assert_allclose(fused.extras["path"],
                                fused.extras["revisit"] + fused.extras["deviation"], atol=1e-6)
     total = sum(fused.extras[k] for k in ("progress", "goal", "semantic", "path"))
@@ -278,7 +303,7 @@ def test_nan_update_is_skipped_and_counted():
     opt = make_optimizer(1e-2, 10, 1.0)
     params = {"w": jnp.ones(3), "b": jnp.zeros(())}
     state = TrainState(params=params, opt_state=opt.init(params), ref_params=None,
-                       clip_params=None, step=jnp.zeros((), jnp.int32),
+                       clip_params=None, perception=None, step=jnp.zeros((), jnp.int32),
                        skipped=jnp.zeros((), jnp.int32), rng=jax.random.PRNGKey(0))
     bad = {"w": jnp.array([1.0, jnp.nan, 0.0]), "b": jnp.ones(())}
     new, ok = guarded_update(opt, state, jnp.float32(1.0), bad)
@@ -311,7 +336,8 @@ def test_checkpoint_round_trip(tmp_path, trainer, bc_run):
     state = jax.tree.map(jnp.copy, state)
     ck = Checkpointer(str(tmp_path / "bc"), {"preset": "test"})
     ck.save(7, state)
-    like = trainer.bc_init(trainer.init_params(jax.random.PRNGKey(1)), jax.random.PRNGKey(1))
+    like = trainer.bc_init(trainer.init_params(jax.random.PRNGKey(1)), jax.random.PRNGKey(1),
+                           state.perception)
     restored, _ = ck.restore(like)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -344,13 +370,16 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
                         miss_rate=jnp.array([0.0, 0.0, 0.5]),
                         label_noise=jnp.array([0.0, 0.0, 0.5]))
     key = jax.random.PRNGKey(6)
+    det = state.perception
 
     def sweep_row(p, nz):
         # the evaluation, and what the policy sees at its reset (the same key) and after
         # one forward 3 m
-        s0 = trainer.reset_batch(jax.random.split(key)[0], eps, nz)
-        s1 = jax.vmap(trainer.env.step)(s0, jnp.ones((n,), jnp.int32))
-        return (trainer.evaluate(p, eps, key, nz), s0.obs.rgb, s0.obs.proposals,
+        # (the env of learned perception: its proposals come from the frozen detector)
+        env, reset_batch = trainer.env_for(det)
+        s0 = reset_batch(jax.random.split(key)[0], eps, nz)
+        s1 = jax.vmap(env.step)(s0, jnp.ones((n,), jnp.int32))
+        return (trainer.evaluate(p, eps, key, nz, det), s0.obs.rgb, s0.obs.proposals,
                 s1.obs.pose_est, batch_env.outcome(s1).collisions)
 
     # One compiled sweep over (parameter set, noise level) pairs.
@@ -358,7 +387,7 @@ def test_evaluate_vmaps_over_parameter_sets_and_noise(trainer, bc_run, val_unsee
     assert out["success"].shape == (3, n) and np.all(np.isfinite(out["ne"]))
     # Rows 0 and 1 (zero noise) equal direct evaluations of their parameter sets.
     for row, params in ((0, params0), (1, state.params)):
-        direct = jax.device_get(trainer.evaluate_rollout(params, eps, key)[0])
+        direct = jax.device_get(trainer.evaluate_rollout(params, eps, key, det)[0])
         for k in ("ne", "success", "steps"):
             np.testing.assert_allclose(out[k][row], direct[k], rtol=1e-4, atol=1e-3)
     # The noise reaches the observations. RGB: x + σ·N(0, 1) clipped to [0, 1], σ = 0.2;
@@ -397,20 +426,19 @@ def test_stored_bc_step_has_the_recurrent_signature(trainer, bc_run):
     parameters (tests/test_policy.py, stored replay) and the quick preset runs it end to end."""
     stored = make_train(dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc,
                                                                         replay="stored")))
-    state = stored.bc_init(bc_run[0], jax.random.PRNGKey(1))
+    state = stored.bc_init(bc_run[0], jax.random.PRNGKey(1), bc_run[1].perception)
     key = jax.random.PRNGKey(2)
     chex.assert_trees_all_equal_shapes_and_dtypes(jax.eval_shape(stored.bc_step, state, key),
                                                   jax.eval_shape(trainer.bc_step, state, key))
 
 
 
-def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, fused_collect):
+def test_train_sr_is_the_protocols_sr_on_the_same_rollout(trainer, grpo_batch, covering):
     """train/sr (GRPO) and evaluation use one success definition, the OpenFly protocol's:
     the final position within the success radius (3-D, strict), STOP or not. STOP inside
     the radius, what r_goal pays, is reported apart as train/stop_in_goal."""
     state, _, _ = grpo_batch
-    key = jax.random.PRNGKey(38)  # the batch with a STOP inside the radius (see above)
-    roll = fused_collect(state, key)
+    key, roll, _, _ = covering  # the batch with a STOP inside the radius
     _, m = trainer.grpo_update(state, roll, key, KNOBS)
     roll, m = jax.device_get((roll, m))
     # By hand: the position after the last action taken, its 3-D distance to the goal.
@@ -441,12 +469,12 @@ WEIGHTED_TERMS = {"lam_p": "progress", "lam_g": "goal", "lam_s": "semantic",
                   "lam_r": "revisit", "lam_c": "deviation"}
 
 
-def test_reward_weights_are_arguments_of_the_compiled_grpo_step(trainer, grpo_batch):
+def test_reward_weights_are_arguments_of_the_compiled_grpo_step(trainer, grpo_batch, covering):
     """New reward weights reuse the compiled GRPO step (no retrace, no compilation), and a
     zero weight removes exactly its own term from the logged reward: the rollout (π_old,
     the same key) is the same, every other term stays as it was."""
     state0, _, _ = grpo_batch
-    key = jax.random.PRNGKey(38)  # the batch with a STOP inside the radius (see above)
+    key = covering[0]  # the batch in which every term pays
 
     def run(knobs):  # the step donates its state: a fresh copy each time
         return jax.device_get(trainer.grpo_step(jax.tree.map(jnp.copy, state0), key, knobs)[1])

@@ -286,6 +286,20 @@ def select_grounding(det: Detections, logits, m: int, grounding_threshold) -> Gr
                      box=pick(det.proposals.box), valid=valid)
 
 
+def detect_view(params: DetectorParams, rgb, cfg: DetectConfig, k: int) -> Detections:
+    """The detector half of :func:`perceive`: the k decoded detections of rgb [H, W, 3]."""
+    chex.assert_rank(rgb, 3)
+    out = apply_detector(params, rgb)
+    return decode(out, rgb.shape[:2], k, cfg.score_threshold, cfg.landmarks_only)
+
+
+def ground_view(params: DetectorParams, det: Detections, tokens, token_mask,
+                cfg: DetectConfig, m: int) -> Grounding:
+    """The grounding half of :func:`perceive`: Γ [m] of ``det`` for tokens/mask [N]."""
+    logits = ground_logits(params, det.query, tokens, token_mask)
+    return select_grounding(det, logits, m, cfg.grounding_threshold)
+
+
 def perceive(params: DetectorParams, rgb, tokens, token_mask, cfg: DetectConfig,
              pcfg: PerceptionConfig) -> tuple[Proposals, Grounding]:
     """Learned perception of one view: (Proposals [K_max], Grounding [M_max]).
@@ -295,7 +309,5 @@ def perceive(params: DetectorParams, rgb, tokens, token_mask, cfg: DetectConfig,
     and vmappable; reads pixels and tokens only.
     """
     chex.assert_rank([rgb, tokens, token_mask], [3, 1, 1])
-    out = apply_detector(params, rgb)
-    det = decode(out, rgb.shape[:2], pcfg.k_max, cfg.score_threshold, cfg.landmarks_only)
-    logits = ground_logits(params, det.query, tokens, token_mask)
-    return det.proposals, select_grounding(det, logits, pcfg.m_max, cfg.grounding_threshold)
+    det = detect_view(params, rgb, cfg, pcfg.k_max)
+    return det.proposals, ground_view(params, det, tokens, token_mask, cfg, pcfg.m_max)

@@ -25,9 +25,10 @@ def bc_optimizer(b_cfg: BCConfig):
     return make_optimizer(b_cfg.lr, b_cfg.schedule_steps or b_cfg.steps, 1.0)
 
 
-def make_bc_step(config: TrainConfig, env, policy, reset_batch: Callable) -> Callable:
-    """The BC step for ``config`` (module docstring); ``reset_batch`` from
-    :func:`s2d_jax.rl.batch_env.make_reset_batch`."""
+def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> Callable:
+    """The BC step for ``config`` (module docstring); ``env_for(state.perception) -> (env,
+    reset_batch)`` from :func:`s2d_jax.rl.perception.make_env_for` (the env the policy
+    acts in, learned perception or not)."""
     env_cfg, b_cfg = config.env, config.bc
     horizon = b_cfg.horizon or env_cfg.max_steps
     optimizer = bc_optimizer(b_cfg)
@@ -39,6 +40,7 @@ def make_bc_step(config: TrainConfig, env, policy, reset_batch: Callable) -> Cal
         optimiser update. Metrics: ``bc/loss``, ``bc/accuracy``, ``bc/steps``,
         ``train/grad_norm``, ``train/skipped``, all []."""
         key_ep, key_reset, key_roll = jax.random.split(key, 3)
+        env, reset_batch = env_for(state.perception)
         episodes, valid = batch_env.sample_train(key_ep, b_cfg.batch, env_cfg)
         state0 = reset_batch(key_reset, episodes)
         if b_cfg.dagger_beta > 0.0 or stored:

@@ -17,10 +17,7 @@ loss on the per-class centre heat map (Gaussian targets, α = 2, β = 4), L1 on 
 edges (cells), cross-entropy on landmark category and colour at the objects' centre
 cells, and binary cross-entropy on the grounding logits of the visible landmarks' cells.
 
-Evaluation (:func:`evaluate_detector`) on held-out scenes against the oracle of the same
-interface (``envs.perception.detect`` / ``ground``, noise-free): recall and precision at
-IoU ≥ 0.5 (greedy one-to-one matching), category and colour accuracy of the matched
-boxes, and grounding precision and recall against the oracle Γ.
+Evaluation on held-out scenes: :mod:`s2d_jax.rl.detect_eval`.
 """
 
 from __future__ import annotations
@@ -37,8 +34,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from s2d_jax.configs import DetectConfig, EnvConfig, NoiseParams
-from s2d_jax import interface
+from s2d_jax.configs import DetectConfig, EnvConfig
 from s2d_jax.envs import camera, language, perception, splits
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.envs.types import Episode, Scene
@@ -49,7 +45,6 @@ from s2d_jax.rl.clip import sample_view_pose
 ROUTE_FRAC = 0.5  # share of training views on expert routes (the rest: free street views)
 MAX_IMAGE_SIGMA = 0.03  # training views get Gaussian RGB noise σ ~ U[0, 0.03]
 YAW_JITTER = 0.1  # rad, std of the yaw jitter of route views
-IOU_MATCH = 0.5
 BOX_WEIGHT = 1.0
 
 
@@ -94,9 +89,11 @@ def expert_poses(episodes: Episode, env_cfg: EnvConfig) -> tuple[jnp.ndarray, jn
 
     The one stepper: the expert agent drives the kinematic ``NavEnv`` through
     ``rollout.unroll``; row t is the true pose after t actions, the last repeated once the
-    episode has ended (a finished env keeps its state).
+    episode has ended (a finished env keeps its state). The expert reads poses only, so the
+    flight renders 4×4 views: the poses are those of any camera, at a fraction of the cost.
     """
-    env = NavEnv(dataclasses.replace(env_cfg, dynamics="kinematic"))
+    tiny = dataclasses.replace(env_cfg.camera, width=4, height=4)
+    env = NavEnv(dataclasses.replace(env_cfg, dynamics="kinematic", camera=tiny))
     b = episodes.start_pose.shape[0]
     key_reset, key_roll = jax.random.split(jax.random.PRNGKey(0))
     state0 = jax.vmap(env.reset)(jax.random.split(key_reset, b), episodes)
@@ -268,94 +265,6 @@ def train_detector(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, progress_c
     metrics.update({"detect/loss_first": float(hist["detect/loss"][0]),
                     "detect/pool_s": pool_s, "detect/train_s": time.perf_counter() - t0})
     return params, metrics
-
-
-# ----------------------------------------------------------------------------- evaluation
-
-
-def box_iou(a, b) -> jnp.ndarray:
-    """Pairwise IoU [P, G] of int pixel boxes a [P, 4], b [G, 4] (u0, v0, u1, v1)."""
-    a, b = a.astype(jnp.float32)[:, None], b.astype(jnp.float32)[None]
-    iw = jnp.maximum(jnp.minimum(a[..., 2], b[..., 2]) - jnp.maximum(a[..., 0], b[..., 0]), 0)
-    ih = jnp.maximum(jnp.minimum(a[..., 3], b[..., 3]) - jnp.maximum(a[..., 1], b[..., 1]), 0)
-    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])
-    inter = iw * ih
-    return inter / jnp.maximum(area(a) + area(b) - inter, 1e-6)
-
-
-def match_boxes(pred, pred_valid, gt, gt_valid, thr: float = IOU_MATCH) -> jnp.ndarray:
-    """Greedy one-to-one matching by descending IoU ≥ thr: the gt row of each pred row
-    [P] int32 (−1 unmatched). pred [P, 4], gt [G, 4] with validity [P], [G]."""
-    iou = jnp.where(pred_valid[:, None] & gt_valid[None, :], box_iou(pred, gt), -1.0)
-
-    def body(_, carry):
-        iou, assign = carry
-        flat = jnp.argmax(iou)
-        r, c = flat // iou.shape[1], flat % iou.shape[1]
-        ok = iou[r, c] >= thr
-        assign = jnp.where(ok, assign.at[r].set(c), assign)
-        iou = jnp.where(ok, iou.at[r, :].set(-1.0).at[:, c].set(-1.0), iou)
-        return iou, assign
-
-    init = (iou, jnp.full((pred.shape[0],), -1, jnp.int32))
-    return jax.lax.fori_loop(0, min(pred.shape[0], gt.shape[0]), body, init)[1]
-
-
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg: DetectConfig):
-    """Summed counts over views, one route view per (episode, key) pair."""
-    poses, n = expert_poses(episodes, env_cfg)
-    pcfg = env_cfg.perception
-
-    def one(ep, pose_seq, n_i, k):
-        k_t, k_r, k_d = jax.random.split(k, 3)
-        pose = pose_seq[jax.random.randint(k_t, (), 0, n_i)]
-        rgb, depth, inst = camera.render(ep.scene, pose, env_cfg.camera, k_r)
-        oracle = perception.detect(inst, depth, ep.scene, k_d, NoiseParams(), pcfg)
-        oracle_g = perception.ground(inst, ep.scene, ep.mention_mask, pcfg)
-        props, gnd = det_lib.perceive(params, rgb, ep.tokens, ep.token_mask, detect_cfg, pcfg)
-        a = match_boxes(props.box, props.valid, oracle.box, oracle.valid)
-        hit = a >= 0
-        ref = oracle.desc[jnp.maximum(a, 0)]  # descriptor of the matched oracle row
-        c = interface.NUM_CATEGORIES
-        cat_ok = jnp.argmax(props.desc[:, :c], -1) == jnp.argmax(ref[:, :c], -1)
-        col_ok = jnp.argmax(props.desc[:, c:], -1) == jnp.argmax(ref[:, c:], -1)
-        ga = match_boxes(gnd.box, gnd.valid, oracle_g.box, oracle_g.valid)
-        return {"gt": jnp.sum(oracle.valid), "pred": jnp.sum(props.valid), "hit": jnp.sum(hit),
-                "cat": jnp.sum(hit & cat_ok), "col": jnp.sum(hit & col_ok),
-                "g_gt": jnp.sum(oracle_g.valid), "g_pred": jnp.sum(gnd.valid),
-                "g_hit": jnp.sum(ga >= 0)}
-
-    views = keys.shape[1]
-    rep = lambda x: jnp.repeat(x, views, axis=0)
-    flat_keys = keys.reshape(-1, *keys.shape[2:])
-    out = jax.vmap(one)(jax.tree.map(rep, episodes), rep(poses), rep(n), flat_keys)
-    return jax.tree.map(jnp.sum, out)
-
-
-def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
-                      detect_cfg: DetectConfig, episodes: int = 32, views: int = 4,
-                      split: str = "val_unseen") -> dict:
-    """Quality of :func:`~s2d_jax.models.detector.perceive` on ``split``'s fixed episodes.
-
-    ``views`` random poses along each episode's expert route, rendered noise-free, are
-    compared with the oracle's proposals and Γ. Returns floats: "det/recall",
-    "det/precision" (IoU ≥ 0.5), "det/cat_acc", "det/col_acc" (of matched boxes),
-    "ground/recall", "ground/precision" (IoU ≥ 0.5 against the oracle Γ) and the counts
-    "det/gt", "det/pred", "ground/gt", "ground/pred".
-    """
-    if episodes < 1 or views < 1:
-        raise ValueError(f"evaluate_detector: episodes and views must be >= 1, got "
-                         f"{episodes}, {views}")
-    eps = splits.make_split(split, episodes, env_cfg)
-    keys = jax.random.split(key, episodes * views).reshape(episodes, views, 2)
-    s = {k: float(v) for k, v in _eval_views(params, eps, keys, env_cfg, detect_cfg).items()}
-    ratio = lambda a, b: s[a] / max(s[b], 1.0)
-    return {"det/recall": ratio("hit", "gt"), "det/precision": ratio("hit", "pred"),
-            "det/cat_acc": ratio("cat", "hit"), "det/col_acc": ratio("col", "hit"),
-            "ground/recall": ratio("g_hit", "g_gt"), "ground/precision": ratio("g_hit", "g_pred"),
-            "det/gt": s["gt"], "det/pred": s["pred"], "ground/gt": s["g_gt"],
-            "ground/pred": s["g_pred"]}
 
 
 # ----------------------------------------------------------------------------- checkpoints

@@ -34,19 +34,29 @@ def make_score(env_cfg: EnvConfig) -> Callable:
 class Evaluation(NamedTuple):
     """Evaluation functions (shapes: B episodes, T = env.max_steps)."""
 
-    evaluate: Callable  # (params, episodes, key, noise=None) -> {name: [B]}
-    evaluate_rollout: Callable  # (params, episodes, key) -> ({name: [B]}, Rollout [T, B])
+    # (params, episodes, key, noise=None, perception=None) -> {name: [B]}
+    evaluate: Callable
+    # (params, episodes, key, perception=None) -> ({name: [B]}, Rollout [T, B])
+    evaluate_rollout: Callable
     evaluate_baselines: Callable  # (episodes, key, noise=None) -> {baseline: {name: [B]}}
-    evaluate_agent: Callable  # (agent, episodes, key, noise=None) -> {name: [B]}
+    # (agent, episodes, key, noise=None, perception=None) -> {name: [B]}
+    evaluate_agent: Callable
 
 
-def make_evaluation(env, policy, reset_batch: Callable, env_cfg: EnvConfig) -> Evaluation:
-    """Greedy S2D policy and scripted baselines over ``env_cfg.max_steps`` steps."""
+def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation:
+    """Greedy S2D policy and scripted baselines over ``env_cfg.max_steps`` steps.
+
+    ``env_for(perception) -> (env, reset_batch)`` (:func:`s2d_jax.rl.perception.make_env_for`):
+    learned agents act in the env of the configured perception, for the detector
+    parameters ``perception`` (traced, vmappable; None in oracle mode). The scripted
+    baselines read no proposals: they run in the plain env."""
     score = make_score(env_cfg)
     horizon = env_cfg.max_steps
 
-    def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None):
+    def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None,
+                      perception=None, plain: bool = False):
         """(per-episode benchmark metrics ``{name: [B]}``, the rollout) of ``agent``."""
+        env, reset_batch = env_for(perception) if not plain else env_for.plain
         key_reset, key_roll = jax.random.split(key)
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
@@ -55,26 +65,30 @@ def make_evaluation(env, policy, reset_batch: Callable, env_cfg: EnvConfig) -> E
                    collisions=end.collisions.astype(jnp.float32))
         return per, roll
 
-    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None):
+    def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None,
+                       perception=None):
         """Per-episode benchmark metrics ``{name: [B]}`` of ``agent`` on ``episodes``."""
-        return rollout_agent(agent, episodes, key, noise)[0]
+        return rollout_agent(agent, episodes, key, noise, perception)[0]
 
     def evaluate_baselines(episodes, key, noise: NoiseParams | None = None):
         """Per-episode metrics of every baseline in ``rollout.BASELINE_NAMES`` (one rollout)."""
         nb, n = len(rollout.BASELINE_NAMES), episodes.start_pose.shape[0]
         tiled = jax.tree.map(lambda x: jnp.concatenate([x] * nb), episodes)
         kinds = jnp.repeat(jnp.arange(nb, dtype=jnp.int32), n)
-        per = evaluate_agent(rollout.baseline_agent(kinds, env_cfg.preset), tiled, key, noise)
+        per = rollout_agent(rollout.baseline_agent(kinds, env_cfg.preset), tiled, key, noise,
+                            plain=True)[0]
         return {name: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], per)
                 for i, name in enumerate(rollout.BASELINE_NAMES)}
 
-    def evaluate(params, episodes, key, noise: NoiseParams | None = None):
-        """Greedy S2D policy; vmap over ``params``, ``key`` or ``noise`` for sweeps."""
+    def evaluate(params, episodes, key, noise: NoiseParams | None = None, perception=None):
+        """Greedy S2D policy; vmap over ``params``, ``key``, ``noise`` or ``perception``
+        for sweeps."""
         return evaluate_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
-                              noise)
+                              noise, perception)
 
-    def evaluate_rollout(params, episodes, key):
+    def evaluate_rollout(params, episodes, key, perception=None):
         """``evaluate`` plus the greedy rollout itself (paths, frames, policy internals)."""
-        return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key)
+        return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
+                             perception=perception)
 
     return Evaluation(evaluate, evaluate_rollout, evaluate_baselines, evaluate_agent)

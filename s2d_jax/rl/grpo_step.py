@@ -1,9 +1,10 @@
 """Stage 2 as pure functions: collect a group rollout with π_old, then E × minibatch
 GRPO updates against the frozen BC reference (paper §3.4).
 
-``make_grpo_step(config, env, policy, reset_batch, shard)`` returns :class:`GRPOFns`:
+``make_grpo_step(config, env_for, policy, shard)`` returns :class:`GRPOFns`:
 
-* ``init(bc_params, clip_params, key) -> state``;
+* ``init(bc_params, clip_params, key, perception=None) -> state`` (``perception``: the
+  frozen detector of learned perception, carried in the state like ψ);
 * ``collect(state, key, knobs) -> Rollout [T, G·M]``: G sampled episodes, each repeated
   M times, rolled out with π_old = ``state.params`` and the composite reward;
 * ``update(state, roll, key, knobs) -> (state, metrics)``: returns, group advantages and
@@ -15,7 +16,8 @@ GRPO updates against the frozen BC reference (paper §3.4).
 
 Static (closed over; a new value compiles a new step): G, M, E, minibatches, horizon T,
 replay, γ, ε_A, the learning-rate schedule, the reward window w, the semantic-reward form
-and every env and model shape. Traced (arguments): the state, the PRNG key and
+and every env and model shape. Traced (arguments): the state (the frozen ψ and detector
+in it), the PRNG key and
 :class:`GRPOKnobs` (the reward's λ weights and thresholds, the clip ε_c and the KL weight
 β), so a sweep over seeds or over these knobs is a ``jax.vmap`` of one compiled step.
 """
@@ -58,7 +60,7 @@ def grpo_knobs(config: TrainConfig, reward: RewardParams | None = None,
 
 
 class GRPOFns(NamedTuple):
-    init: Callable  # (bc_params, clip_params, key) -> TrainState
+    init: Callable  # (bc_params, clip_params, key, perception=None) -> TrainState
     collect: Callable  # (state, key, knobs) -> Rollout, traceable
     collect_loop: Callable  # (state, key, knobs) -> Rollout, one jitted call per time step
     update: Callable  # (state, roll, key, knobs) -> (state, metrics)
@@ -77,10 +79,11 @@ def to_groups(x, g: int):
     return jnp.moveaxis(x, 0, 2)
 
 
-def make_grpo_step(config: TrainConfig, env, policy, reset_batch: Callable,
-                   shard: Callable, mesh: Mesh | None = None) -> GRPOFns:
-    """The GRPO functions for ``config`` (module docstring). ``reset_batch`` and ``shard``
-    from :mod:`s2d_jax.rl.batch_env`; ``mesh`` places a new state replicated over it."""
+def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callable,
+                   mesh: Mesh | None = None) -> GRPOFns:
+    """The GRPO functions for ``config`` (module docstring). ``env_for(state.perception)
+    -> (env, reset_batch)`` from :func:`s2d_jax.rl.perception.make_env_for`, ``shard`` from
+    :mod:`s2d_jax.rl.batch_env`; ``mesh`` places a new state replicated over it."""
     env_cfg, g_cfg = config.env, config.grpo
     horizon = g_cfg.horizon or env_cfg.max_steps
     n_groups, m = g_cfg.episodes_per_iter, g_cfg.group_size
@@ -96,11 +99,12 @@ def make_grpo_step(config: TrainConfig, env, policy, reset_batch: Callable,
                           eps_g=env_cfg.success_radius, semantic=config.semantic_reward),
         in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
 
-    def grpo_init(bc_params, clip_params, key) -> TrainState:
+    def grpo_init(bc_params, clip_params, key, perception=None) -> TrainState:
         # Fresh buffers: the step donates its state, and callers keep using ``bc_params``.
         copy = lambda t: jax.tree.map(jnp.copy, t)
         return new_train_state(copy(bc_params), optimizer, key, ref_params=copy(bc_params),
-                               clip_params=copy(clip_params), mesh=mesh)
+                               clip_params=copy(clip_params), perception=copy(perception),
+                               mesh=mesh)
 
     def reward_hook(clip_params, txt_emb, rparams: RewardParams):
         """The composite reward r_t (paper Eq. r_t) as a rollout step hook."""
@@ -119,9 +123,10 @@ def make_grpo_step(config: TrainConfig, env, policy, reset_batch: Callable,
 
         return hook
 
-    def prepare(clip_params, key):
-        """Sample G episodes, repeat each M times, reset, initial reward state."""
+    def prepare(clip_params, perception, key):
+        """Sample G episodes, repeat each M times, reset, initial reward state; the env."""
         key_ep, key_reset = jax.random.split(key)
+        env, reset_batch = env_for(perception)
         episodes, valid = jax.tree.map(lambda x: rollout.repeat_episodes(x, m),
                                        batch_env.sample_train(key_ep, n_groups, env_cfg))
         state0 = reset_batch(key_reset, episodes)
@@ -130,7 +135,7 @@ def make_grpo_step(config: TrainConfig, env, policy, reset_batch: Callable,
         emb0 = encode_views(clip_params, state0.obs.rgb)
         rstate0 = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0, 0))(
             config.reward_window, emb0.shape[-1], state0.obs.pose_est[:, :3], emb0, txt_emb)
-        return state0, shard(rstate0), txt_emb, valid
+        return env, state0, shard(rstate0), txt_emb, valid
 
     def parts(params, ref_params, clip_params, txt_emb, knobs: GRPOKnobs):
         """The sampling agent π_old (π_ref beside it) and the reward hook."""
@@ -146,31 +151,32 @@ def make_grpo_step(config: TrainConfig, env, policy, reset_batch: Callable,
     def grpo_collect(state: TrainState, key, knobs: GRPOKnobs) -> rollout.Rollout:
         """Roll out M trajectories for each of G sampled episodes with π_old = state.params."""
         key_prep, key_roll = jax.random.split(jax.random.fold_in(key, 0))
-        state0, rstate0, txt_emb, valid = prepare(state.clip_params, key_prep)
+        env, state0, rstate0, txt_emb, valid = prepare(state.clip_params, state.perception,
+                                                       key_prep)
         agent, hook = parts(state.params, state.ref_params, state.clip_params, txt_emb, knobs)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon, hook, rstate0)
         return mask_invalid(roll, valid)
 
     # The unfused path: the same rollout as one jitted call per time step from Python.
     @jax.jit
-    def _loop_init(params, ref_params, clip_params, key, knobs):
+    def _loop_init(params, ref_params, clip_params, perception, key, knobs):
         key_prep, key_roll = jax.random.split(key)
-        state0, rstate0, txt_emb, valid = prepare(clip_params, key_prep)
+        _, state0, rstate0, txt_emb, valid = prepare(clip_params, perception, key_prep)
         agent, _ = parts(params, ref_params, clip_params, txt_emb, knobs)
         keys = jax.random.split(key_roll, horizon)
         return (agent.init(state0), rstate0, state0), txt_emb, keys, valid
 
     @jax.jit
-    def _loop_step(params, ref_params, clip_params, knobs, txt_emb, carry, key_t):
+    def _loop_step(params, ref_params, clip_params, perception, knobs, txt_emb, carry, key_t):
         agent, hook = parts(params, ref_params, clip_params, txt_emb, knobs)
-        return rollout.make_body(env, agent, hook)(carry, key_t)
+        return rollout.make_body(env_for(perception)[0], agent, hook)(carry, key_t)
 
     def grpo_collect_loop(state: TrainState, key, knobs: GRPOKnobs) -> rollout.Rollout:
-        p, r, c = state.params, state.ref_params, state.clip_params
-        carry, txt_emb, keys, valid = _loop_init(p, r, c, jax.random.fold_in(key, 0), knobs)
+        p, r, c, d = state.params, state.ref_params, state.clip_params, state.perception
+        carry, txt_emb, keys, valid = _loop_init(p, r, c, d, jax.random.fold_in(key, 0), knobs)
         state0, trs = carry[2], []
         for t in range(horizon):
-            carry, tr = _loop_step(p, r, c, knobs, txt_emb, carry, keys[t])
+            carry, tr = _loop_step(p, r, c, d, knobs, txt_emb, carry, keys[t])
             trs.append(tr)
         roll = rollout.finish(state0, carry, jax.tree.map(lambda *x: jnp.stack(x), *trs))
         return mask_invalid(roll, valid)

@@ -8,7 +8,8 @@ builders' pure functions into a :class:`Trainer`:
   ``jax.jit`` program from the group rollout to the last minibatch update; ``knobs``
   (:class:`~s2d_jax.rl.grpo_step.GRPOKnobs`: reward weights, ε_c, β) are traced, and
   ``trainer.grpo_knobs`` holds the configured ones;
-* ``evaluate(params, episodes, key, noise) -> per-episode metrics`` and its relatives
+* ``evaluate(params, episodes, key, noise, perception) -> per-episode metrics`` and its
+  relatives
   (:mod:`s2d_jax.rl.evaluation`), vmappable over parameter sets, seeds and noise levels.
 
 Both steps skip (and count) an update whose loss or gradient is not finite, and donate
@@ -35,6 +36,7 @@ from s2d_jax.envs import spec_from_config
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import batch_env
+from s2d_jax.rl.perception import make_env_for
 from s2d_jax.rl.bc_step import bc_optimizer, make_bc_step
 from s2d_jax.rl.evaluation import make_evaluation
 from s2d_jax.rl.grpo_step import GRPOKnobs, grpo_knobs, make_grpo_step
@@ -47,19 +49,20 @@ class Trainer(NamedTuple):
     env: NavEnv
     policy: Any
     init_params: Callable  # jitted (key) -> params
-    bc_init: Callable  # (params, key) -> TrainState
+    bc_init: Callable  # (params, key, perception=None) -> TrainState
     bc_step: Callable  # jitted (state, key) -> (state, metrics), donates state
-    grpo_init: Callable  # (bc_params, clip_params, key) -> TrainState
+    grpo_init: Callable  # (bc_params, clip_params, key, perception=None) -> TrainState
     grpo_step: Callable  # jitted (state, key, knobs) -> (state, metrics), donates state
     grpo_collect: Callable  # (state, key, knobs) -> Rollout, traceable (fused in grpo_step)
     grpo_collect_loop: Callable  # (state, key, knobs) -> Rollout, a jitted call per time step
     grpo_update: Callable  # jitted (state, rollout, key, knobs) -> (state, metrics)
     grpo_knobs: GRPOKnobs  # the configured knobs (float32 leaves)
-    evaluate: Callable  # jitted (params, episodes, key, noise=None) -> {name: [B]}
-    evaluate_rollout: Callable  # jitted (params, episodes, key) -> ({name: [B]}, Rollout)
+    evaluate: Callable  # jitted (params, episodes, key, noise=None, perception=None) -> {..}
+    evaluate_rollout: Callable  # jitted (params, episodes, key, perception=None) -> (.., Rollout)
     evaluate_baselines: Callable  # jitted (episodes, key, noise=None) -> {baseline: {..}}
     evaluate_agent: Callable  # (agent, episodes, key, noise=None) -> {name: [B]}
-    reset_batch: Callable  # (key, episodes [B], noise=None) -> batched env state (sharded)
+    reset_batch: Callable  # (key, episodes [B], noise=None) -> plain batched env state (sharded)
+    env_for: Callable  # (perception) -> (env, reset_batch) the policy acts in (rl/perception.py)
     traces: TraceCounter  # traces of each jitted function above, by field name
 
 
@@ -69,9 +72,10 @@ def static_config(config: TrainConfig) -> TrainConfig:
     What is left is what the compiled steps close over: the env, the model, the BC and
     GRPO sections (shapes, counts, switches, learning rates and their schedules, γ, ε_A),
     the reward window and the semantic-reward form, and the frozen encoder's compute
-    dtype. Reset: the seed, the logging, evaluation and checkpoint cadences, the
-    evaluation section, the encoder's pre-training, and what the GRPO step takes as traced
-    ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``). Two configs with
+    dtype, the perception mode and the detector's sizes and thresholds (learned perception
+    runs inside the steps). Reset: the seed, the logging, evaluation and checkpoint
+    cadences, the evaluation section, the encoder's and the detector's training, and what
+    the GRPO step takes as traced ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``). Two configs with
     equal static parts can share one trainer.
     """
     g0 = GRPOConfig()
@@ -80,6 +84,8 @@ def static_config(config: TrainConfig) -> TrainConfig:
         config, seed=d.seed, eval=EvalConfig(), reward=RewardParams(),
         log_every=d.log_every, eval_every=d.eval_every, checkpoint_every=d.checkpoint_every,
         clip=ClipConfig(compute_dtype=config.clip.compute_dtype),
+        detect=dataclasses.replace(config.detect, steps=d.detect.steps, batch=d.detect.batch,
+                                   lr=d.detect.lr, episodes=d.detect.episodes),
         grpo=dataclasses.replace(config.grpo, clip_eps=g0.clip_eps, beta=g0.beta,
                                  eval_every=g0.eval_every))
 
@@ -89,10 +95,11 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
     env = NavEnv(config.env)
     policy = make_policy(config.model, spec_from_config(config.env))  # the trainer's one policy
     shard = batch_env.make_shard(mesh)
-    reset_batch = batch_env.make_reset_batch(env, shard)
-    evaluation = make_evaluation(env, policy, reset_batch, config.env)
+    env_for = make_env_for(config, env, shard)  # learned or oracle perception
+    reset_batch = env_for.plain[1]
+    evaluation = make_evaluation(env_for, policy, config.env)
     bc_opt = bc_optimizer(config.bc)
-    grpo = make_grpo_step(config, env, policy, reset_batch, shard, mesh)
+    grpo = make_grpo_step(config, env_for, policy, shard, mesh)
     traces = TraceCounter()
 
     def jit(name, fn, **kwargs):
@@ -104,19 +111,21 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         obs = jax.tree.map(lambda x: x[0], state.obs)
         return policy.init(key_pol, obs)
 
-    def bc_init(params, key):
+    def bc_init(params, key, perception=None):
         # Fresh buffers: the step donates its state, and callers keep using ``params``.
-        return new_train_state(jax.tree.map(jnp.copy, params), bc_opt, key, mesh=mesh)
+        copy = lambda t: jax.tree.map(jnp.copy, t)
+        return new_train_state(copy(params), bc_opt, key, perception=copy(perception),
+                               mesh=mesh)
 
     return Trainer(
         config=config, env=env, policy=policy, init_params=jit("init_params", init_params),
         bc_init=bc_init,
-        bc_step=jit("bc_step", make_bc_step(config, env, policy, reset_batch),
-                    donate_argnums=0),
+        bc_step=jit("bc_step", make_bc_step(config, env_for, policy), donate_argnums=0),
         grpo_init=grpo.init, grpo_step=jit("grpo_step", grpo.step, donate_argnums=0),
         grpo_collect=grpo.collect, grpo_collect_loop=grpo.collect_loop,
         grpo_update=jit("grpo_update", grpo.update), grpo_knobs=grpo_knobs(config),
         evaluate=jit("evaluate", evaluation.evaluate),
         evaluate_rollout=jit("evaluate_rollout", evaluation.evaluate_rollout),
         evaluate_baselines=jit("evaluate_baselines", evaluation.evaluate_baselines),
-        evaluate_agent=evaluation.evaluate_agent, reset_batch=reset_batch, traces=traces)
+        evaluate_agent=evaluation.evaluate_agent, reset_batch=reset_batch, env_for=env_for,
+        traces=traces)

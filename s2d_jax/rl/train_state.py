@@ -24,6 +24,7 @@ class TrainState:
     opt_state: Any  # optax state of make_optimizer
     ref_params: Any  # frozen π_ref (GRPO); None during BC
     clip_params: Any  # frozen ψ_I, ψ_T of the composite reward (GRPO); None during BC
+    perception: Any  # frozen detector + grounding head (learned perception); None: oracle
     step: jnp.ndarray  # [] int32 updates attempted
     skipped: jnp.ndarray  # [] int32 updates skipped for non-finite loss/gradient
     rng: jnp.ndarray  # PRNG key carried across steps (checkpointed)
@@ -45,7 +46,7 @@ def make_optimizer(lr: float, total_steps: int, max_grad_norm: float):
 
 
 def new_train_state(params, optimizer, key, ref_params=None, clip_params=None,
-                    mesh: Mesh | None = None) -> TrainState:
+                    perception=None, mesh: Mesh | None = None) -> TrainState:
     """A state at update 0 for ``params`` (taken as they are: copy what the caller keeps,
     since the steps donate their state).
 
@@ -53,7 +54,7 @@ def new_train_state(params, optimizer, key, ref_params=None, clip_params=None,
     second call sees other input shardings than the first and compiles the step again.
     """
     state = TrainState(params=params, opt_state=optimizer.init(params),
-                       ref_params=ref_params, clip_params=clip_params,
+                       ref_params=ref_params, clip_params=clip_params, perception=perception,
                        step=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32),
                        rng=jnp.copy(key))
     if mesh is not None:

@@ -27,7 +27,8 @@ from s2d_jax.rl.train import make_train  # noqa: E402
 
 
 def main():
-    cfg = apply_overrides(preset("smoke"), {"bc.batch": 8})
+    # Oracle perception: sharding is about the batch axis, and the trainer is the same.
+    cfg = apply_overrides(preset("smoke"), {"bc.batch": 8, "perception": "oracle"})
     mesh = Mesh(np.array(jax.devices()), ("data",))
     single, sharded = make_train(cfg), make_train(cfg, mesh=mesh)
     params = single.init_params(jax.random.PRNGKey(0))
