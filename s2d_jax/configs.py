@@ -222,6 +222,11 @@ class EnvConfig:
                  "TaskConfig.goal_height_above",
                  f"> collision_margin + 2 m = {self.collision_margin + 2.0}",
                  t.goal_height_above)
+        sc = self.scene
+        n_dist = min(int(round(sc.landmark_distractor_frac * sc.num_landmarks)),
+                     sc.num_landmarks - 1)  # envs/scene.max_duplicates
+        _require(t.duplicate_landmarks <= n_dist, "TaskConfig.duplicate_landmarks",
+                 f"<= the scene's distractor landmarks = {n_dist}", t.duplicate_landmarks)
         _require(t.min_start_goal >= self.success_radius, "TaskConfig.min_start_goal",
                  f">= EnvConfig.success_radius = {self.success_radius} (no episode starts "
                  "inside the success radius)", t.min_start_goal)
@@ -254,8 +259,23 @@ class TaskConfig:
     min_start_goal: float = 25.0  # strictly more than the success radius
     num_train_scenes: int = 64
     num_eval_scenes: int = 32
+    # Harder tasks (envs/task_rules.py; all off by default, on in the aerialvln presets).
+    # duplicate_landmarks: landmarks a city holds that repeat another's category and colour
+    # (at most the scene's distractor count); a route landmark is then the first of its
+    # pair reached after the previous clause, said "the next ..." when one was passed before.
+    duplicate_landmarks: int = 0
+    min_repeats: int = 0  # route landmarks an episode must refer to as "the next ..."
+    pass_then_turn: bool = False  # every route passes a landmark before turning at a later one
+    hide_first_landmark: bool = False  # the first sub-goal's landmark is not in the start views
 
     def __post_init__(self):
+        _at_least(self, "duplicate_landmarks min_repeats", 0)
+        _require(self.min_repeats == 0 or self.duplicate_landmarks > 0,
+                 "TaskConfig.min_repeats", "0 unless duplicate_landmarks > 0", self.min_repeats)
+        _require(self.min_repeats <= self.min_subgoals, "TaskConfig.min_repeats",
+                 f"<= min_subgoals = {self.min_subgoals}", self.min_repeats)
+        _require(not self.pass_then_turn or self.max_subgoals >= 2, "TaskConfig.pass_then_turn",
+                 "False unless max_subgoals >= 2 (a pass and a later turn)", self.pass_then_turn)
         _at_least(self, "min_subgoals", 1)
         _at_least(self, "max_subgoals", self.min_subgoals)
         _positive(self, "altitude_min")

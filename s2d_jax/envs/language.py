@@ -224,6 +224,18 @@ def describe(category: jnp.ndarray, color: jnp.ndarray) -> tuple[jnp.ndarray, jn
     return ids, mask
 
 
+_NEXT = _V.index["next"]
+
+
+def with_next(phrase: tuple[jnp.ndarray, jnp.ndarray], repeat) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(ids [..., 3], mask [..., 3])`` -> ``[..., 4]``: "next <colour> <category>" where
+    ``repeat`` [...] (a landmark of the same pair was passed before), else the phrase as is."""
+    ids, mask = phrase
+    nxt = jnp.full(ids.shape[:-1] + (1,), _NEXT, jnp.int32)
+    return (jnp.concatenate([nxt, ids], -1),
+            jnp.concatenate([jnp.asarray(repeat, bool)[..., None], mask], -1))
+
+
 def render(kinds: str | tuple[str, ...], variant: jnp.ndarray | int,
            lm: tuple[jnp.ndarray, jnp.ndarray] | None = None,
            direction: jnp.ndarray | int = LEFT,
@@ -233,7 +245,8 @@ def render(kinds: str | tuple[str, ...], variant: jnp.ndarray | int,
     ``kinds`` (static) names one clause kind or a family; ``which`` (traced) picks
     the kind in the family and ``variant`` (any int ≥ 0, taken modulo the kind's
     count; 0 = shortest) its phrasing. ``lm`` is a :func:`describe` phrase for
-    ``{lm}``; ``direction`` LEFT/RIGHT fills ``{dir}``.
+    ``{lm}`` (or any ``(ids [W], mask [W])`` phrase, e.g. :func:`with_next`'s W = 4: the
+    buffer is then ``[W·L]``); ``direction`` LEFT/RIGHT fills ``{dir}``.
     """
     kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
     table, offsets, counts = (jnp.asarray(a) for a in family_table(kinds))
@@ -242,8 +255,9 @@ def render(kinds: str | tuple[str, ...], variant: jnp.ndarray | int,
     lm_ids, lm_mask = lm if lm is not None else (jnp.zeros(3, jnp.int32), jnp.zeros(3, bool))
     dir_id = jnp.asarray(_DIR_IDS)[direction]
     zeros = jnp.zeros_like(row)
-    single = jnp.stack([jnp.where(row == SLOT_DIR, dir_id, row), zeros, zeros], -1)
-    single_ok = jnp.stack([row != PAD, zeros != 0, zeros != 0], -1)
+    pad = [zeros] * (lm_ids.shape[-1] - 1)
+    single = jnp.stack([jnp.where(row == SLOT_DIR, dir_id, row), *pad], -1)
+    single_ok = jnp.stack([row != PAD, *(z != 0 for z in pad)], -1)
     is_lm = (row == SLOT_LM)[:, None]
     ids = jnp.where(is_lm, lm_ids[None, :], single)
     valid = jnp.where(is_lm, lm_mask[None, :], single_ok)
@@ -256,8 +270,9 @@ def instruction(variants: jnp.ndarray | None, open_kind, move_kind, move_dir, mo
 
     open_kind [] index into OPEN_KINDS; move_kind [G] into MOVE_KINDS, move_dir [G]
     LEFT/RIGHT (turn direction or side of the passed landmark), move_lm
-    (ids [G, 3], mask [G, 3]) and move_valid [G] per sub-goal; goal_kind [] into
-    GOAL_KINDS, goal_lm (ids [3], mask [3]). ``variants`` [2G+3] int ≥ 0 pick the
+    (ids [G, W], mask [G, W]) and move_valid [G] per sub-goal; goal_kind [] into
+    GOAL_KINDS, goal_lm (ids [W], mask [W]) (W = 3 for :func:`describe`, 4 for
+    :func:`with_next`). ``variants`` [2G+3] int ≥ 0 pick the
     phrasings (opening, G connectors, G moves, goal connector, goal); None = all
     shortest. Clauses are joined by "then" connectors. Returns :func:`pack`'s
     ``(ids [max_len], mask, needed)``.

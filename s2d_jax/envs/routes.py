@@ -16,7 +16,9 @@ a box. An episode:
 
 Landmarks are referenced by colour + category, and only landmarks whose pair is
 unique in the scene are used, so colour or category alone never suffices when a
-distractor exists. Relations (turn direction, side of a passed landmark) come
+distractor exists. The harder tasks of :mod:`s2d_jax.envs.task_rules` (TaskConfig
+switches, off by default) add duplicate pairs under an order rule, a pass before a turn,
+and starts from which the first landmark is out of view. Relations (turn direction, side of a passed landmark) come
 from the route geometry. Under jit, C candidate routes are drawn and the first
 valid one (found, fits R reference rows and N tokens, start farther than
 min_start_goal from the goal, expert cost within the step limit) is kept.
@@ -34,12 +36,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from s2d_jax.configs import EnvConfig
-from s2d_jax.envs import actions, language
+from s2d_jax.envs import actions, language, task_rules
 from s2d_jax.envs import scene as scene_lib
 from s2d_jax.envs.types import Episode, Scene
 
 NUM_CANDIDATES = 8
 MAX_ROUNDS = 16  # rounds of NUM_CANDIDATES candidates before an episode is flagged invalid
+# With a harder-task rule on (envs/task_rules.py) fewer candidates pass (about 6 % at the
+# aerialvln preset's 64x64 camera, most of them rejected by the hidden-first-landmark
+# test), so a round draws HARD_CANDIDATES.
+HARD_CANDIDATES = 32
+
+
+def num_candidates(cfg: EnvConfig) -> int:
+    """Candidates a round draws: NUM_CANDIDATES, HARD_CANDIDATES with any task rule on."""
+    return HARD_CANDIDATES if task_rules.any_rule(cfg) else NUM_CANDIDATES
 # Per preset: blocks per hop between sub-goals, blocks of the final hop (0 = the goal
 # landmark sits at the last sub-goal's intersection, weighted w_stay against moving on),
 # decay of P(#sub-goals), start offset behind the first sub-goal (fractions of a block;
@@ -70,11 +81,14 @@ def _hops(u_pick, scene, cfg: EnvConfig, n_sub):
     u_pick [G+2, S] uniforms drive the random choices."""
     sc, shape, g_max = cfg.scene, ROUTE_SHAPE[cfg.preset], cfg.task.max_subgoals
     corner = scene_lib.landmark_corner(scene, sc)  # [S, 2]
-    ok = scene_lib.unique_landmark_mask(scene)
-    lm0, found = _gumbel_pick(u_pick[0], ok)
+    ok, log_w = task_rules.landmark_choice(scene, cfg)  # unique pairs, equal weights by default
+    lm0, found = _gumbel_pick(u_pick[0], ok, log_w)
     node = corner[lm0]
     back = node[None, :] - _DIRS  # the start street must exist: node − u₀ on the grid
     d_ok = jnp.all((back >= 0) & (back <= sc.grid), -1)
+    if task_rules.start_blocks(cfg) > 1:  # a longer start leg: node − k·u₀ for every k
+        far = node[None, :] - task_rules.start_blocks(cfg) * _DIRS
+        d_ok &= jnp.all((far >= 0) & (far <= sc.grid), -1)
     u = jnp.asarray(_DIRS)[_gumbel_pick(u_pick[1, :4], d_ok)[0]]
     node_id = lambda ij: ij[..., 0] * (sc.grid + 1) + ij[..., 1]
     visited = jax.nn.one_hot(node_id(node), (sc.grid + 1) ** 2, dtype=bool)
@@ -92,7 +106,8 @@ def _hops(u_pick, scene, cfg: EnvConfig, n_sub):
         cand = ok & ~used & ((delta[:, 0] == 0) | (delta[:, 1] == 0)) & (h >= lo) & (h <= hi)
         fresh = ~jnp.all(v == -u[None], -1) & ~visited[node_id(jnp.maximum(corner, 0))]
         cand &= jnp.where(h > 0, fresh, final)
-        pick, any_c = _gumbel_pick(u_m, cand, jnp.where(h == 0, np.log(shape["w_stay"]), 0.0))
+        pick, any_c = _gumbel_pick(u_m, cand,
+                                   jnp.where(h == 0, np.log(shape["w_stay"]), 0.0) + log_w)
         moved = h[pick] > 0
         new_node = jnp.where(active, corner[pick], node)
         new_u = jnp.where(active & moved, v[pick], u)
@@ -171,6 +186,9 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
     # Start on the street behind the first sub-goal (a whole block = an intersection).
     lo, hi = shape["start"]
     d = pitch * jnp.where(u[1] < shape["p_node"], 1.0, lo + (hi - lo) * u[2])
+    if t.hide_first_landmark:  # 2-3 blocks behind, so that the landmark can be out of view
+        lo, hi = task_rules.HIDDEN_START
+        d = pitch * (lo + (hi - lo) * u[2])
     start_xy = node_xy[0] - u_in[0].astype(jnp.float32) * d
     z0, zc = t.altitude_min + (t.altitude_max - t.altitude_min) * u[3:5]
     n_turns = int(round(2 * np.pi / mo["turn"]))
@@ -208,13 +226,24 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
     left = jnp.where(move == TURN, actions.cross2(u_m, v_m) > 0, side > 0)
     move_dir = jnp.where(left, language.LEFT, language.RIGHT)
     move_lm = jax.vmap(language.describe)(scene.category[lms[:g_max]], scene.color[lms[:g_max]])
+    goal_lm = language.describe(scene.category[gl], scene.color[gl])
+    rules_ok = jnp.asarray(True)
+    if t.duplicate_landmarks:  # the order rule; "the next <pair>" after a passed twin
+        seq, seq_ok, pos = task_rules.passes(nodes, u_in, hop_dir, hop_len, n_sub, d, cfg)
+        order_ok, repeat = task_rules.order_rule(scene, lms, n_sub, seq, seq_ok, pos, cfg)
+        move_lm = language.with_next(move_lm, repeat[:g_max])
+        goal_lm = language.with_next(goal_lm, repeat[n_sub])
+        rules_ok &= order_ok & (jnp.sum(repeat) >= t.min_repeats)
+    if t.pass_then_turn:
+        rules_ok &= task_rules.pass_before_turn(move, m_idx[:g_max] < n_sub, PASS, TURN)
+    if t.hide_first_landmark:
+        rules_ok &= task_rules.hidden_from(scene, jnp.append(start_xy, z0), yaw0, lms[0], cfg)
     open_kind = jnp.where(zc - z0 > mo["vstep"], 1, jnp.where(z0 - zc > mo["vstep"], 2, 0))
     vertical = jnp.where(zg - zc > mo["vstep"], G_CLIMB,
                          jnp.where(zc - zg > mo["vstep"], G_LOWER, G_ABOVE))
     neutral = u[7] < 0.4
     goal_kind = jnp.where(above, jnp.where(neutral, G_ABOVE, vertical), G_BESIDE)
-    args = (open_kind, move, move_dir, move_lm, sub_valid, goal_kind,
-            language.describe(scene.category[gl], scene.color[gl]), t.max_tokens)
+    args = (open_kind, move, move_dir, move_lm, sub_valid, goal_kind, goal_lm, t.max_tokens)
     # Drawn phrasings, or all-shortest ones when those do not fit (one batched render).
     both = jnp.stack([variants, jnp.zeros_like(variants)])
     ids, mask, need = jax.vmap(lambda v: language.instruction(v, *args))(both)
@@ -227,7 +256,7 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
     subgoals = jnp.concatenate([node_xy[:g_max], jnp.full((g_max, 1), zc)], -1)
     valid = (found & (ref_len <= t.max_ref_len) & (need_s <= t.max_tokens)
              & (jnp.linalg.norm(goal[:2] - start_xy) > t.min_start_goal)
-             & (cost <= cfg.max_steps - 2))
+             & (cost <= cfg.max_steps - 2) & rules_ok)
     episode = Episode(
         scene=scene, start_pose=jnp.append(jnp.append(start_xy, z0), yaw0), goal=goal,
         subgoals=jnp.where(sub_valid[:, None], subgoals, 0.0), subgoal_valid=sub_valid,
@@ -238,9 +267,9 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
 
 
 def _draw(key, scene: Scene, env_cfg: EnvConfig):
-    """One round: NUM_CANDIDATES candidates from ``key``; the first valid one and whether
+    """One round: :func:`num_candidates` candidates from ``key``; the first valid one and whether
     any was valid."""
-    u = jax.random.uniform(key, (NUM_CANDIDATES, num_uniforms(env_cfg)), minval=1e-6,
+    u = jax.random.uniform(key, (num_candidates(env_cfg), num_uniforms(env_cfg)), minval=1e-6,
                            maxval=1.0 - 1e-6)
     eps, ok = jax.vmap(lambda ui: _candidate(ui, scene, env_cfg))(u)
     pick = jnp.argmax(ok)
@@ -251,7 +280,7 @@ def sample_episode_and_valid(key, env_cfg: EnvConfig, scene: Scene):
     """One episode on ``scene`` (pure, jittable, vmappable over keys and scenes) and whether
     its route is valid (bool []).
 
-    Round r draws NUM_CANDIDATES candidates from ``fold_in(key, r)`` (round 0 from ``key``
+    Round r draws :func:`num_candidates` candidates from ``fold_in(key, r)`` (round 0 from ``key``
     itself) and keeps the first valid one; rounds repeat, up to MAX_ROUNDS, while none is.
     A route still invalid after that is returned flagged ``False``: the trainer masks such
     an episode out of every loss and ``splits.make_split`` refuses it, so no flagged episode

@@ -16,7 +16,12 @@ buildings (category 0, colour ≥ NUM_LANDMARK_COLORS, some invalid = empty
 lots), the rest is padding. Invalid rows (empty lots, padding) have half 0 and a
 finite centre far below the ground, so no ray or segment ever reaches them.
 Distractors: a fraction of the landmarks copy the category of another landmark
-in another colour or its colour in another category.
+in another colour or its colour in another category. With ``duplicates`` = k > 0
+(``TaskConfig.duplicate_landmarks``, off by default) the last k distractors copy both the
+category and the colour of their source landmark instead: the city then holds the same
+"<colour> <category>" more than once, and an instruction has to say which one is meant
+(``envs/routes.py``: "the next <colour> <category>", the first one reached after the
+previous clause).
 """
 
 from __future__ import annotations
@@ -84,10 +89,18 @@ def _lot_geometry(cfg: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
     return (block_lo + bits * q).astype(np.float32), bits.astype(np.float32)
 
 
-def _landmark_semantics(key: jax.Array, cfg: SceneConfig) -> tuple[jax.Array, jax.Array]:
-    """Categories and colours ``[L]``: base landmarks then distractor copies."""
+def max_duplicates(cfg: SceneConfig) -> int:
+    """How many distractors a city has, the most that can be exact duplicates."""
+    return min(int(round(cfg.landmark_distractor_frac * cfg.num_landmarks)),
+               cfg.num_landmarks - 1)
+
+
+def _landmark_semantics(key: jax.Array, cfg: SceneConfig,
+                        duplicates: int = 0) -> tuple[jax.Array, jax.Array]:
+    """Categories and colours ``[L]``: base landmarks then distractor copies; the last
+    ``duplicates`` distractors are exact (category and colour) copies of their source."""
     num_l = cfg.num_landmarks
-    n_dist = min(int(round(cfg.landmark_distractor_frac * num_l)), num_l - 1)
+    n_dist = max_duplicates(cfg)
     n_base = num_l - n_dist
     k_cat, k_col, k_src, k_mode, k_shift_c, k_shift_k = jax.random.split(key, 6)
     # Base landmarks cycle through permutations, so a scene shows many categories/colours.
@@ -107,12 +120,17 @@ def _landmark_semantics(key: jax.Array, cfg: SceneConfig) -> tuple[jax.Array, ja
     src_cat, src_col = base_cat[src], base_col[src]
     d_col = jnp.where(recolour, (src_col + col_shift) % semantics.NUM_LANDMARK_COLORS, src_col)
     d_cat = jnp.where(recolour, src_cat, (src_cat - 1 + cat_shift) % NUM_LANDMARK_CATEGORIES + 1)
+    if duplicates:  # static: the default draws exactly the arrays it always drew
+        exact = jnp.arange(n_dist) >= n_dist - duplicates
+        d_col = jnp.where(exact, src_col, d_col)
+        d_cat = jnp.where(exact, src_cat, d_cat)
     return (jnp.concatenate([base_cat, d_cat]).astype(jnp.int32),
             jnp.concatenate([base_col, d_col]).astype(jnp.int32))
 
 
-def generate_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
-    """A procedural city from ``key`` (pure, jittable, vmappable over keys).
+def generate_scene(key: jax.Array, cfg: SceneConfig, duplicates: int = 0) -> Scene:
+    """A procedural city from ``key`` (pure, jittable, vmappable over keys); ``duplicates``
+    (static, ≤ :func:`max_duplicates`) landmarks repeat another's category and colour.
 
     Returns a Scene with center/half ``[S, 3]``, category/color ``[S]`` int32,
     valid ``[S]`` bool, S = cfg.num_objects; layout in the module docstring.
@@ -128,7 +146,7 @@ def generate_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
 
     lot = jax.random.permutation(k_lot, lots)  # landmarks get the first L lots
     # --- landmarks: category-dependent size, anchored at the block corner of their lot
-    cat, col = _landmark_semantics(k_sem, cfg)
+    cat, col = _landmark_semantics(k_sem, cfg, duplicates)
     shape = jnp.asarray(_LANDMARK_SHAPES)[cat]  # [L, 6]
     u = jax.random.uniform(k_lsize, (num_l, 3))
     short = shape[:, 0] + u[:, 0] * (shape[:, 1] - shape[:, 0])
@@ -181,6 +199,13 @@ def landmark_corner(scene: Scene, cfg: SceneConfig) -> jnp.ndarray:
     ij = jnp.clip(ij, 0, cfg.grid)
     is_lm = scene.valid & (scene.category > 0)
     return jnp.where(is_lm[:, None], ij, -1)
+
+
+def same_pair(scene: Scene) -> jnp.ndarray:
+    """``[S, S]`` bool: both rows are valid landmarks of the same (category, colour)."""
+    is_lm = scene.valid & (scene.category > 0)
+    return ((scene.category[:, None] == scene.category[None, :])
+            & (scene.color[:, None] == scene.color[None, :]) & is_lm[None, :] & is_lm[:, None])
 
 
 def unique_landmark_mask(scene: Scene) -> jnp.ndarray:

@@ -62,7 +62,7 @@ def random_scene_seed(key, split: str, env_cfg: EnvConfig, shape=()):
 def scene_from_seed(seed, env_cfg: EnvConfig) -> Scene:
     """The scene of integer ``seed`` (traced or not)."""
     key = jax.random.fold_in(jax.random.PRNGKey(_SCENE_ROOT), seed)
-    return scene_lib.generate_scene(key, env_cfg.scene)
+    return scene_lib.generate_scene(key, env_cfg.scene, env_cfg.task.duplicate_landmarks)
 
 
 @functools.lru_cache(maxsize=None)
@@ -96,7 +96,7 @@ def make_split(split: str, num_episodes: int, env_cfg: EnvConfig, with_valid: bo
     if bad.size:
         raise ValueError(f"split {split!r}: episode(s) {bad[:8].tolist()} (scene seeds "
                          f"{np.asarray(seeds)[bad[:8]].tolist()}) have no valid route after "
-                         f"{routes.MAX_ROUNDS} x {routes.NUM_CANDIDATES} candidates; the task "
+                         f"{routes.MAX_ROUNDS} x {routes.num_candidates(env_cfg)} candidates; the task "
                          "config (TaskConfig, max_steps) leaves these scenes no route")
     return (eps, ok) if with_valid else eps
 
