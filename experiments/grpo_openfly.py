@@ -18,10 +18,13 @@ import time
 SIZED_FOR = {"quick": "a 2-core CPU (about 11 minutes on a 2-core Xeon; by its speed)",
              "full": "one GPU (5 min 24 s measured on an H200; 8 min 42 s on an H100 "
                      "before background compilation)",
-             "smoke": "the tests"}
+             "smoke": "the tests",
+             "aerialvln": "one GPU (aerialvln-synth, long horizons; experiments.grpo_aerialvln)",
+             "aerialvln_smoke": "a 2-core CPU smoke of the aerialvln pipeline (under 3 "
+                                "minutes; a test)"}
 
 
-def preset_help() -> str:
+def preset_help(default: str = "quick") -> str:
     """The epilog's preset lines, generated from ``s2d_jax.configs`` so they cannot drift."""
     from s2d_jax.configs import PRESET_NAMES, preset
 
@@ -29,7 +32,7 @@ def preset_help() -> str:
     for name in PRESET_NAMES:
         c = preset(name)
         cam, g = c.env.camera, c.grpo
-        text = (f"{'(default) ' if name == 'quick' else ''}{cam.width}x{cam.height} RGB-D, "
+        text = (f"{'(default) ' if name == default else ''}{cam.width}x{cam.height} RGB-D, "
                 f"d_h={c.model.d_h}, H={c.model.history}; CLIP {c.clip.steps} x "
                 f"{c.clip.batch} views, BC {c.bc.steps} x {c.bc.batch} expert episodes, GRPO "
                 f"{g.iterations} x ({g.episodes_per_iter} episodes x {g.group_size} "
@@ -46,14 +49,17 @@ SET_HELP = """--set takes dotted keys of the typed config, e.g.
 """
 
 
-def parse_args(argv=None):
+def parse_args(argv=None, default_preset: str = "quick",
+               prog: str = "python -m experiments.grpo_openfly", description: str | None = None):
+    """The main job's options; another entry point (experiments.grpo_aerialvln) passes its
+    default preset, program name and description."""
     from s2d_jax.configs import PRESET_NAMES
 
     p = argparse.ArgumentParser(
-        prog="python -m experiments.grpo_openfly", description=__doc__.splitlines()[0],
-        epilog=preset_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="quick", choices=PRESET_NAMES,
-                   help="named configuration (default: quick)")
+        prog=prog, description=description or __doc__.splitlines()[0],
+        epilog=preset_help(default_preset), formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default=default_preset, choices=PRESET_NAMES,
+                   help=f"named configuration (default: {default_preset})")
     p.add_argument("--run-dir", default=None,
                    help="output directory (default: runs/<preset>-seed<N>)")
     p.add_argument("--seed", type=int, default=None,
@@ -89,8 +95,9 @@ def build_config(args):
     return apply_overrides(preset(args.preset), overrides)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def main(argv=None, **parser_kwargs) -> int:
+    """Run the job; ``parser_kwargs`` go to :func:`parse_args`."""
+    args = parse_args(argv, **parser_kwargs)
     try:
         config = build_config(args)
         stages = tuple(s for s in args.stages.split(",") if s)

@@ -556,6 +556,15 @@ AERIALVLN_ENV = EnvConfig(
     scene=SceneConfig(grid=6, num_objects=96, num_landmarks=32),
 )
 
+# The aerialvln-synth benchmark with the harder tasks on (envs/task_rules.py): 4 landmarks
+# of a city repeat another's category and colour, every route passes a landmark before it
+# turns at a later one, and the first landmark is out of the start views.
+AERIALVLN_TASK = dataclasses.replace(AERIALVLN_ENV.task, duplicate_landmarks=4,
+                                     pass_then_turn=True, hide_first_landmark=True)
+# Horizon of BC and GRPO on aerialvln: covers the 95th percentile of the expert's actions
+# over train episodes (measured with rl.route_report.expert_steps; README, "AerialVLN").
+AERIALVLN_HORIZON = 200
+
 _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
     # BC through stored carries: on 2 cores a batch of 16 expert episodes cost about 1.2x a
@@ -601,6 +610,38 @@ _PRESETS: dict[str, TrainConfig] = {
         log_every=2,
         eval_every=2,
         checkpoint_every=2,
+    ),
+    # aerialvln-synth on one GPU: 64x64 views, d_h 128, H 16; BC on whole expert
+    # trajectories and GRPO rollouts of AERIALVLN_HORIZON steps, both through stored
+    # carries (memory plan: docs/PERFORMANCE.md, "AerialVLN memory").
+    "aerialvln": TrainConfig(
+        env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=64, height=64),
+                                task=AERIALVLN_TASK),
+        model=ModelConfig(d_h=128, history=16, max_nodes=128),
+        clip=ClipConfig(steps=1000, batch=256),
+        detect=DetectConfig(steps=1500, batch=128, episodes=256),
+        bc=BCConfig(steps=600, batch=64, lr=2e-3, horizon=AERIALVLN_HORIZON, replay="stored"),
+        grpo=GRPOConfig(iterations=40, episodes_per_iter=16, group_size=8, epochs=2,
+                        minibatches=2, lr=1e-4, horizon=AERIALVLN_HORIZON, replay="stored",
+                        eval_every=10),
+        eval=EvalConfig(episodes=256),
+        log_every=25, eval_every=100, checkpoint_every=200,
+    ),
+    # The whole aerialvln pipeline on a 2-core CPU in under 3 minutes (a test): the
+    # benchmark's city, routes, rules and horizons at tiny model and image sizes.
+    "aerialvln_smoke": TrainConfig(
+        env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=16, height=16),
+                                task=AERIALVLN_TASK),
+        model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
+        clip=ClipConfig(steps=10, batch=16),
+        detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
+        bc=BCConfig(steps=2, batch=2, lr=3e-3, horizon=AERIALVLN_HORIZON, replay="stored",
+                    schedule_steps=200),
+        grpo=GRPOConfig(iterations=2, episodes_per_iter=1, group_size=2, epochs=1,
+                        minibatches=1, horizon=AERIALVLN_HORIZON, replay="stored",
+                        eval_every=2),
+        eval=EvalConfig(episodes=4, splits=("val_unseen",)),
+        log_every=1, eval_every=2, checkpoint_every=2,
     ),
 }
 

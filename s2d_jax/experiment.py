@@ -306,10 +306,14 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
 
 
 def results_markdown(results: dict, config: TrainConfig) -> str:
-    cols = ("ne", "sr", "osr", "spl", "spl_clipped")
-    names = {"spl_clipped": "SPLc"}
+    aerial = config.env.protocol == "aerialvln"  # + nDTW, SDTW against the reference path
+    cols = ("ne", "sr", "osr", "spl", "spl_clipped") + (("ndtw", "sdtw") if aerial else ())
+    names = {"spl_clipped": "SPLc", "ndtw": "nDTW", "sdtw": "SDTW"}
+    r = config.env.success_radius
+    protocol = (f"AerialVLN protocol: NE in x/y; SR, OSR within {r:g} m in x/y; nDTW and SDTW "
+                f"(x 100) against the reference path, normalised by {r:g} m. " if aerial else "")
     lines = [f"# Results ({config.env.protocol} protocol)", "",
-             "NE in metres; SR, OSR, SPL in percent. SPL is OpenFly's own formula (not "
+             protocol + "NE in metres; SR, OSR, SPL in percent. SPL is OpenFly's own formula (not "
              "clipped; it can exceed 100 when an agent stops inside the success radius short "
              "of the straight-line distance); SPLc is the standard SPL of Anderson et al. "
              "(2018), success x shortest / max(path, shortest).", "",
@@ -344,6 +348,7 @@ def make_plots(config: TrainConfig, logger: RunLogger, run_dir: str, split, eps,
     os.makedirs(out, exist_ok=True)
     for stage in ("bc", "grpo"):
         hist = logger.history.get(stage, {})
+        hist = {("eval/sr (val_unseen)" if k == "eval/sr" else k): v for k, v in hist.items()}
         viz.plot_curves(hist, os.path.join(out, f"curves_{stage}.png"), f"{stage} learning curves")
     vocab = language.default_vocabulary()
     paths = np.asarray(rollout.positions(roll))

@@ -12,6 +12,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from s2d_jax.configs import EnvConfig
 from s2d_jax.envs import metrics, routes, splits
@@ -46,17 +47,35 @@ def baseline_metrics(env: NavEnv, episodes: Episode, key) -> dict:
             for i, name in enumerate(names)}
 
 
+def flying_config(env_cfg: EnvConfig) -> EnvConfig:
+    """``env_cfg`` under kinematic dynamics with a 4x4 camera: what the expert and the
+    scripted baselines fly in here. None of them reads the images, so their paths and
+    metrics are those of the full camera; the episodes themselves are always sampled with
+    ``env_cfg`` (its camera decides the hidden-first-landmark test, envs/task_rules.py)."""
+    return dataclasses.replace(env_cfg, dynamics="kinematic",
+                               camera=dataclasses.replace(env_cfg.camera, width=4, height=4))
+
+
+def expert_steps(split_name: str, env_cfg: EnvConfig, num_episodes: int,
+                 seed: int = 0) -> np.ndarray:
+    """Actions ``[B]`` (STOP included) the expert takes on the split's first
+    ``num_episodes`` episodes: the length a training horizon must cover."""
+    episodes = splits.make_split(split_name, num_episodes, env_cfg)
+    env = NavEnv(flying_config(env_cfg))
+    fn = jax.jit(lambda e, k: rollout_metrics(env, rollout.expert_agent(env_cfg.preset), e, k))
+    return np.asarray(fn(episodes, jax.random.PRNGKey(seed))["steps"])
+
+
 def report(split_name: str, env_cfg: EnvConfig, num_episodes: int, seed: int = 0) -> dict:
     """Route statistics and expert / baseline metrics of a split's first ``num_episodes``
-    under kinematic dynamics (percent / metres).
+    under kinematic dynamics (percent / metres), flown in :func:`flying_config`.
 
     Keys: split, preset, episodes, valid_routes, route_length_m, start_goal_m, subgoals,
     "expert" (the aggregated metrics plus mean_steps and collisions) and "baselines"
     (the same row for 'random', 'stop' and 'forward').
     """
-    env_cfg = dataclasses.replace(env_cfg, dynamics="kinematic")
     episodes, ok = splits.make_split(split_name, num_episodes, env_cfg, with_valid=True)
-    env = NavEnv(env_cfg)
+    env = NavEnv(flying_config(env_cfg))
     out = {"split": split_name, "preset": env_cfg.preset, "episodes": num_episodes,
            "valid_routes": float(jnp.mean(ok)),
            "route_length_m": float(jnp.mean(jax.vmap(routes.route_length)(episodes))),

@@ -1,0 +1,90 @@
+"""aerialvln-synth as a benchmark: the expert on the harder tasks, the training horizons,
+the entry point and the whole pipeline's CPU smoke (experiments.grpo_aerialvln)."""
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from s2d_jax.configs import AERIALVLN_HORIZON, preset
+from s2d_jax.envs import splits
+from s2d_jax.rl import route_report
+
+SMOKE_BUDGET_S = 180.0  # the issue's limit for the CPU smoke, compilation included
+
+
+@pytest.mark.parametrize("split", splits.SPLITS)
+def test_expert_solves_the_harder_tasks(split):
+    """Expert SR >= 98 % and its own nDTW / SDTW >= 0.9 (docs/RESULTS.md has the 256-episode
+    report; here 16 episodes a split)."""
+    rep = route_report.report(split, preset("aerialvln").env, 16)
+    assert rep["valid_routes"] == 1.0
+    ex = rep["expert"]
+    assert ex["sr"] >= 98.0, ex
+    assert ex["ndtw"] >= 90.0 and ex["sdtw"] >= 90.0, ex
+    assert ex["osr"] >= ex["sr"]
+    # the scripted baselines do not solve it
+    assert rep["baselines"]["stop"]["sr"] == 0.0
+    assert rep["baselines"]["forward"]["sr"] <= 25.0
+
+
+def test_training_horizon_covers_the_expert_routes():
+    cfg = preset("aerialvln")
+    steps = route_report.expert_steps("train", cfg.env, 64)
+    assert steps.min() >= 20  # long routes: hundreds of metres in 5 m steps
+    for sec in (cfg.bc, cfg.grpo):
+        assert sec.horizon == AERIALVLN_HORIZON and sec.horizon <= cfg.env.max_steps
+    assert np.mean(steps <= AERIALVLN_HORIZON) >= 0.95, np.sort(steps)[-8:]
+    smoke = preset("aerialvln_smoke")
+    assert smoke.bc.horizon == smoke.grpo.horizon == AERIALVLN_HORIZON
+    assert smoke.env.task == cfg.env.task and smoke.env.max_steps == cfg.env.max_steps
+
+
+def test_entry_point_defaults_to_the_aerialvln_preset(capsys):
+    from experiments import grpo_aerialvln, grpo_openfly
+
+    args = grpo_openfly.parse_args([], default_preset=grpo_aerialvln.DEFAULT_PRESET)
+    assert args.preset == "aerialvln"
+    assert grpo_openfly.build_config(args).env.protocol == "aerialvln"
+    assert grpo_openfly.parse_args([]).preset == "quick"  # the main job's default stays
+    assert grpo_aerialvln.main(["--set", "grpo.group_size=0"]) == 2
+    assert "group_size" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        grpo_aerialvln.main(["--help"])
+    out = capsys.readouterr().out
+    assert "grpo_aerialvln" in out and "(default) 64x64" in out
+
+
+def test_aerialvln_smoke_runs_the_whole_pipeline(tmp_path):
+    """clip -> bc -> grpo -> eval on the aerialvln_smoke preset in under 3 minutes; the
+    AerialVLN protocol in every output; the long-horizon GRPO step compiles once."""
+    from s2d_jax.experiment import run
+    from s2d_jax.rl.train import make_train
+
+    cfg = preset("aerialvln_smoke")
+    t0 = time.time()
+    trainer = make_train(cfg)
+    results = run(cfg, str(tmp_path), progress=False, trainer=trainer)
+    wall = time.time() - t0
+    print(f"aerialvln_smoke wall time: {wall:.1f} s")
+    assert wall <= SMOKE_BUDGET_S, wall
+    assert trainer.traces["grpo_step"] == 1 and trainer.traces["bc_step"] == 1
+    with open(tmp_path / "results.json") as f:
+        saved = json.load(f)
+    assert saved == json.loads(json.dumps(results))
+    keys = {"ne", "sr", "osr", "ndtw", "sdtw", "episodes"}
+    assert keys <= set(saved["val_unseen"])
+    for name in ("random", "stop", "forward", "expert", "bc"):
+        assert keys <= set(saved["baselines"][name]["val_unseen"]), name
+    assert saved["baselines"]["expert"]["val_unseen"]["sr"] >= 75.0  # 4 episodes
+    assert saved["baselines"]["stop"]["val_unseen"]["sr"] == 0.0
+    table = (tmp_path / "results.md").read_text()
+    assert "nDTW" in table and "SDTW" in table and "in x/y" in table
+    for name in ("curves_bc.png", "curves_grpo.png", "birdseye_val_unseen.png", "frames_dta.png"):
+        assert os.path.getsize(tmp_path / "plots" / name) > 0, name
+    recs = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    assert any(r["stage"] == "grpo" and "eval/sr" in r for r in recs)
+    assert max(r.get("train/episode_len", 0) for r in recs) <= AERIALVLN_HORIZON
