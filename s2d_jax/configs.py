@@ -628,10 +628,12 @@ _PRESETS: dict[str, TrainConfig] = {
         log_every=25, eval_every=100, checkpoint_every=200,
     ),
     # The whole aerialvln pipeline on a 2-core CPU in under 3 minutes (a test): the
-    # benchmark's city, routes, rules and horizons at tiny model and image sizes.
+    # benchmark's city, routes, rules and horizons at tiny model and image sizes, and
+    # 250-step episodes (every expert route measured took at most 213 actions) so that
+    # the evaluation rollouts take half the time.
     "aerialvln_smoke": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=16, height=16),
-                                task=AERIALVLN_TASK),
+                                task=AERIALVLN_TASK, max_steps=250),
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
         detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),

@@ -40,7 +40,7 @@ def test_training_horizon_covers_the_expert_routes():
     assert np.mean(steps <= AERIALVLN_HORIZON) >= 0.95, np.sort(steps)[-8:]
     smoke = preset("aerialvln_smoke")
     assert smoke.bc.horizon == smoke.grpo.horizon == AERIALVLN_HORIZON
-    assert smoke.env.task == cfg.env.task and smoke.env.max_steps == cfg.env.max_steps
+    assert smoke.env.task == cfg.env.task and smoke.env.max_steps >= steps.max() + 2
 
 
 def test_entry_point_defaults_to_the_aerialvln_preset(capsys):

@@ -152,7 +152,7 @@ def test_duplicates_repeat_a_pair_and_default_scenes_do_not_change():
 
 def test_with_next_prefixes_only_repeats():
     vocab = language.default_vocabulary()
-    phrase = language.describe(jnp.asarray([1, 2]), jnp.asarray([0, 2]))
+    phrase = jax.vmap(language.describe)(jnp.asarray([1, 2]), jnp.asarray([0, 2]))
     ids, mask = language.with_next(phrase, jnp.asarray([True, False]))
     words = [[vocab.words[i] for i, k in zip(r, m) if k]
              for r, m in zip(np.asarray(ids).tolist(), np.asarray(mask).tolist())]
