@@ -577,14 +577,16 @@ _PRESETS: dict[str, TrainConfig] = {
     # BC through stored carries: on 2 cores a batch of 16 expert episodes cost about 1.2x a
     # batch of 8 (a step's fixed cost dominates), against about 2x with the recurrent replay,
     # so BC sees 11,200 expert episodes instead of 5,600 in about the same time.
+    # With the detect stage (learned perception, about 1 min here) BC runs 500 steps
+    # (8,000 expert episodes) and GRPO 16 iterations, to stay within 10 minutes.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
-        detect=DetectConfig(steps=400, batch=32, episodes=64),  # episodes = eval.episodes
-        bc=BCConfig(steps=700, batch=16, lr=3e-3, horizon=40, replay="stored"),
-        grpo=GRPOConfig(iterations=20, episodes_per_iter=4, group_size=4, epochs=2,
-                        minibatches=2, lr=1e-4, horizon=40),
+        detect=DetectConfig(steps=300, batch=32, episodes=64),  # episodes = eval.episodes
+        bc=BCConfig(steps=500, batch=16, lr=3e-3, horizon=40, replay="stored"),
+        grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
+                        minibatches=2, lr=1e-4, horizon=40, eval_every=4),
         eval=EvalConfig(episodes=64),
-        log_every=20, eval_every=100, checkpoint_every=100,
+        log_every=25, eval_every=125, checkpoint_every=125,
     ),
     # One GPU (H200: 5 min 24 s with background compilation; H100: 8 min 42 s before it;
     # see docs/PERFORMANCE.md): 64x64 views, d_h 128,
