@@ -7,7 +7,9 @@ Measures on whatever backend JAX runs (compilation excluded, each figure the
 best of ``--repeats`` timed runs after a warm-up):
 
 * ``render_frames_per_s``       ray-cast RGB-D + instance frames
-* ``env_steps_per_s``           kinematic env steps (rendering, detector, grounding included)
+* ``env_steps_per_s``           kinematic env steps (rendering, detector, grounding included;
+  with ``--perception learned``, every preset's default, the learned detector and
+  grounding head on each view, as the policy sees it; ``oracle``: the simulator's labels)
 * ``env_steps_per_s_mjx``       MJX quadrotor env steps
 * ``policy_steps_per_s``        S2D policy steps (vmapped ``step``)
 * ``rollout_agent_steps_per_s`` policy + env steps inside one ``lax.scan`` rollout
@@ -17,7 +19,8 @@ best of ``--repeats`` timed runs after a warm-up):
 * ``grpo_collect_s`` / ``grpo_update_s`` the GRPO iteration's two phases timed apart
   (the rollout with π_old, π_ref and the reward; the E × minibatch update)
 
-``--roofline`` adds, per phase (env step, policy step, reward, rollout step, update), the
+``--roofline`` adds, per phase (env step, policy step, reward, rollout step, update, and
+with learned perception the detector and grounding head alone), the
 FLOPs and bytes that XLA's cost analysis of the compiled program reports, per agent step,
 and the fraction of the card's memory bandwidth and bf16 rate the measured time reaches
 (``roofline`` in the JSON). XLA's cost analysis counts a loop body once, so each phase is
@@ -124,7 +127,14 @@ def bench_render(cfg, b, steps, repeats):
 
 
 def bench_env(cfg, b, steps, repeats, dynamics="kinematic", roof: dict | None = None):
+    from s2d_jax.rl import detect
+    from s2d_jax.rl.perception import PerceptionEnv, learned_observation
+
     env = NavEnv(dataclasses.replace(cfg.env, dynamics=dynamics, max_steps=10**6))
+    det = None
+    if cfg.perception == "learned":  # the env step the policy sees: detector included
+        det = detect.init_params(jax.random.PRNGKey(2), cfg.env, cfg.detect)
+        env = PerceptionEnv(env, det, cfg.detect, cfg.env.perception)
     state = _batch_states(env, b, jax.random.PRNGKey(1))
     n = actions.num_actions(cfg.env.preset)
 
@@ -144,6 +154,11 @@ def bench_env(cfg, b, steps, repeats, dynamics="kinematic", roof: dict | None = 
     if roof is not None:
         a = jnp.ones((b,), jnp.int32)
         roof[f"env_step_{dynamics}"] = roofline_row(cost(jax.vmap(env.step), state, a), b, per_s)
+        if det is not None:  # the detector and grounding head alone, one view each
+            see = jax.vmap(lambda o, k: learned_observation(det, o, k, 0.0, 0.0, cfg.detect,
+                                                            cfg.env.perception))
+            keys = jax.random.split(jax.random.PRNGKey(3), b)
+            roof["perception"] = roofline_row(cost(see, state.obs, keys), b, None)
     return per_s
 
 

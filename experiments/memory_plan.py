@@ -44,17 +44,22 @@ def analyse(trainer, which: str) -> dict:
     from s2d_jax.rl import clip
     from s2d_jax.envs import language
 
+    from s2d_jax.rl import detect
+
     cfg, key = trainer.config, jax.random.PRNGKey(0)
     params = jax.eval_shape(trainer.init_params, key)
+    # The frozen detector the steps carry with learned perception (its shapes are what count).
+    det = (detect.init_params(key, cfg.env, cfg.detect) if cfg.perception == "learned"
+           else None)
     if which == "bc":
-        state = jax.eval_shape(trainer.bc_init, params, key)
+        state = jax.eval_shape(trainer.bc_init, params, key, det)
         fn, args = trainer.bc_step, (state, key)
     else:
         cam = cfg.env.camera
         clip_params = jax.eval_shape(lambda k: clip.init_clip(
             k, cfg.clip, language.default_vocabulary().size, (cam.height, cam.width),
             cfg.env.task.max_tokens), key)
-        state = jax.eval_shape(trainer.grpo_init, params, clip_params, key)
+        state = jax.eval_shape(trainer.grpo_init, params, clip_params, key, det)
         fn, args = trainer.grpo_step, (state, key, trainer.grpo_knobs)
     t0 = time.time()
     ma = fn.lower(*args).compile().memory_analysis()
