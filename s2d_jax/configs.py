@@ -43,6 +43,7 @@ SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/sp
 COMPUTE_DTYPES = ("float32", "bfloat16")  # models.encoders.DTYPES maps them to jnp dtypes
 GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored_logits
 SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward
+HISTORY_AGGS = ("mean", "none")  # see ModelConfig.history_agg
 GRAVITY = 9.81  # m/s²
 
 
@@ -285,7 +286,11 @@ class ModelConfig:
     loc_eps: float = 1e-6
     prompt_len: int = 40  # tokens of the serialised structured prompt
     semantic_enhancement: bool = True
-    dta: bool = True  # False: mean of history
+    dta: bool = True  # False: history_agg in place of DTA's relevance weights α
+    # What the main temporal branch aggregates when dta=False (read only then): "mean", the
+    # uniform mean of the valid history; "none", no history term (h̃ = LN(h_t)). Key frames of
+    # the sparse grounding branch are still ranked by α in both.
+    history_agg: str = "mean"
     sparse_grounding: bool = True
     loc: bool = True
     compute_dtype: str = "float32"  # "float32" | "bfloat16"
@@ -296,6 +301,10 @@ class ModelConfig:
 
     def __post_init__(self):
         _one_of(self.compute_dtype, COMPUTE_DTYPES, "ModelConfig.compute_dtype")
+        _one_of(self.history_agg, HISTORY_AGGS, "ModelConfig.history_agg")
+        _require(not self.dta or self.history_agg == "mean", "ModelConfig.history_agg",
+                 "'mean' (its default) while dta=True: it names what replaces DTA",
+                 self.history_agg)
         _at_least(self, "num_heads history max_nodes stagnation_window decoder_layers "
                         "cnn_width vocab_size", 1)
         _at_least(self, "max_nodes", 2)

@@ -168,3 +168,26 @@ def test_one_frame_is_selected(setup):
     assert float(alpha[0]) == pytest.approx(1.0) and valid.tolist() == [True, False]
     assert int(idx[0]) == 0 and float(jnp.abs(m_t).max()) > 0
     assert json.loads(D.prompt_to_text(prompt))[0]["frame"] == -1
+
+
+def test_history_agg_none_drops_the_history_term(setup):
+    """dta=False, history_agg="none": h̃ = LN(h_t) (no history); key frames, prompt and m_t
+    as with DTA."""
+    params, h_t, e_bar, _, buf = setup
+    full = _jit(_module().apply)(params, h_t, e_bar, buf, jnp.zeros(4), 3)
+    none = _jit(_module(dta=False, history_agg="none").apply)(params, h_t, e_bar, buf,
+                                                               jnp.zeros(4), 3)
+    np.testing.assert_allclose(none[0], _ln(params, h_t), atol=1e-5)
+    for a, b in zip(full[1:], none[1:]):
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32),
+                                   atol=1e-6)
+
+
+def test_history_agg_is_validated():
+    from s2d_jax.configs import ModelConfig
+
+    with pytest.raises(ValueError, match="ModelConfig.history_agg"):
+        ModelConfig(dta=False, history_agg="max")
+    with pytest.raises(ValueError, match="while dta=True"):
+        ModelConfig(history_agg="none")
+    assert ModelConfig(dta=False, history_agg="none").history_agg == "none"

@@ -1,7 +1,8 @@
 """Relevance-aware dynamic temporal aggregation with sparse key-frame grounding (paper §3.3).
 
 * α_{t,τ} = softmax_τ((W_q^hist ē)ᵀ W_h h_τ / √d_h) over the valid history B_t;
-* h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: uniform mean instead of α);
+* h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: ``history_agg="mean"``, the
+  uniform mean instead of α, or ``"none"``, no history term);
 * I_t = TopK(α, min(K_r, |B_t|)); the cached grounding tuples Z_τ of those frames are
   serialised by ``build_prompt`` (its own structured vocabulary below) and
   m_t = LMEnc(p^rag): a small transformer over the prompt tokens, pooled and projected to
@@ -204,6 +205,7 @@ class DTAModule(nn.Module):
     dta: bool = True
     sparse_grounding: bool = True
     dtype: Any = jnp.float32
+    history_agg: str = "mean"  # with dta=False: "mean" | "none" (ModelConfig.history_agg)
 
     @nn.compact
     def __call__(self, h_t, e_bar, buf: HistoryBuffer, pose, t):
@@ -213,7 +215,12 @@ class DTAModule(nn.Module):
         # (W_q ē)ᵀ W_h h_τ = (W_hᵀ W_q ē)ᵀ h_τ: pull the query back instead of projecting H keys.
         alpha = relevance_weights(w_h.astype(dt) @ q, buf.h, buf.valid)
         n_valid = jnp.sum(buf.valid)
-        w = alpha if self.dta else buf.valid / jnp.maximum(n_valid, 1)
+        if self.dta:
+            w = alpha
+        elif self.history_agg == "mean":
+            w = buf.valid / jnp.maximum(n_valid, 1)
+        else:
+            w = jnp.zeros_like(alpha)
         summary = w.astype(dt) @ buf.h.astype(dt)  # Σ_τ w_τ h_τ; W_v is linear (no bias)
         hist = nn.Dense(self.d_h, use_bias=False, dtype=dt, name="w_v")(summary)
         h_tilde = nn.LayerNorm(dtype=dt, name="ln")(h_t.astype(dt) + hist)

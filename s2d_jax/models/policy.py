@@ -67,7 +67,7 @@ class S2DNet(nn.Module):
                                         (3, c.d_h))
         self.dta = dta_lib.DTAModule(c.d_h, c.key_frames, c.prompt_len, c.lm_dim, c.lm_layers,
                                      c.num_heads, spec.d_sens, c.dta, c.sparse_grounding,
-                                     dtype=dt)
+                                     dtype=dt, history_agg=c.history_agg)
         self.loc = loc_lib.LocModule(c.d_h, spec.d_sens, c.loc_eps, c.loc, dtype=dt)
         self.decoder = Decoder(spec.num_actions, c.num_heads, c.decoder_layers, dtype=dt)
 
