@@ -1,0 +1,127 @@
+"""The paper's experiments as one-command sweeps, seeds vmapped inside one program a variant.
+
+    python -m experiments.sweep ladder|loo|reward --preset P [--seeds 3] [--run-dir DIR]
+        [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--set key=value ...]
+    python -m experiments.sweep robust --source RUN_DIR [--variant full] [--run-dir DIR]
+        [--resume]
+
+ladder: Baseline -> + semantic enhancement -> + DTA -> + sparse grounding -> + LOC (BC)
+-> + GRPO (Table 4). loo: full, full - DTA, full - LOC, DTA -> mean of history (BC +
+GRPO each). reward: one BC policy, then basic GRPO (goal/stop only), + semantic, +
+progress, + path compliance and the full composite, all in one compiled GRPO program.
+robust: a trained run (a sweep run directory, or a main-job run directory) under image
+noise, pose drift and detector miss / label noise, every level in one compiled evaluation.
+
+The benchmark is the preset's env (openfly-synth, or aerialvln-synth for its presets).
+Outputs in --run-dir (default runs/sweep-<kind>-<preset>): sweep.json, sweep.md,
+plots/sr_bars.png or plots/noise.png, variants/<name>.json (one a finished variant: --resume
+skips it) with its parameters beside it. --reuse DIR copies finished variants of another
+sweep's run directory that are the same computation (the ladder's "+ LOC" and "full" rows
+are the reward sweep's "bc" and the leave-one-out sweep's "full").
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+KINDS = ("ladder", "loo", "reward", "robust")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """"3" -> [0, 1, 2]; "0,4,7" -> [0, 4, 7]."""
+    try:
+        if "," in text:
+            seeds = [int(s) for s in text.split(",") if s]
+        else:
+            seeds = list(range(int(text)))
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: expected a count (3) or a list (0,4,7)") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds {text!r}: need distinct non-negative seeds, at least one")
+    return seeds
+
+
+def parse_args(argv=None):
+    from s2d_jax.configs import PRESET_NAMES
+
+    p = argparse.ArgumentParser(prog="python -m experiments.sweep",
+                                description=__doc__.splitlines()[0], epilog=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=KINDS)
+    p.add_argument("--preset", default="quick", choices=PRESET_NAMES)
+    p.add_argument("--seeds", default="3", help="a count (seeds 0..N-1) or a list (default 3)")
+    p.add_argument("--run-dir", default=None)
+    p.add_argument("--resume", action="store_true", help="skip the finished variants")
+    p.add_argument("--reuse", action="append", default=[], metavar="DIR",
+                   help="copy identical finished variants from another sweep's run directory")
+    p.add_argument("--rows", default=None, help="comma-separated subset of the sweep's rows "
+                   "(plus the rows they start from)")
+    p.add_argument("--chunk", type=int, default=0, help="members (variants x seeds) per "
+                   "compiled call, to bound device memory (0: all at once)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--source", default=None, help="robust: the trained run directory")
+    p.add_argument("--variant", default="full", help="robust: the variant of a sweep source")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache (a resumed sweep then skips compiles)")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        from s2d_jax.configs import apply_overrides, preset
+        from s2d_jax.sweep.variants import SWEEPS
+
+        overrides = {}
+        for item in args.overrides:
+            key, sep, value = item.partition("=")
+            if not sep:
+                raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+            overrides[key.strip()] = value.strip()
+        base = apply_overrides(preset(args.preset), overrides)
+        seeds = parse_seeds(args.seeds)
+        if args.kind == "robust":
+            if not args.source:
+                raise ValueError("robust needs --source RUN_DIR (a trained run directory)")
+            sweep = None
+        else:
+            sweep = SWEEPS[args.kind]
+            if args.rows:
+                sweep = sweep.select(tuple(r for r in args.rows.split(",") if r))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.compile_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    run_dir = args.run_dir or os.path.join("runs", f"sweep-{args.kind}-{args.preset}")
+    meta = {"preset": args.preset, "command": " ".join(["python -m experiments.sweep"]
+                                                       + list(argv or sys.argv[1:]))}
+    t0 = time.time()
+    try:
+        if sweep is None:
+            from s2d_jax.sweep.robust import run_robust
+
+            result = run_robust(args.source, run_dir, args.variant,
+                                progress=not args.no_progress, resume=args.resume, meta=meta)
+        else:
+            from s2d_jax.sweep.runner import run_sweep
+
+            result = run_sweep(sweep, base, run_dir, seeds, args.resume, args.reuse,
+                               not args.no_progress, args.chunk, meta)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{args.kind}: {len(result['rows'])} rows x {len(result['seeds'])} seeds in "
+          f"{time.time() - t0:.0f} s -> {os.path.join(run_dir, 'sweep.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,303 @@
+"""Run a training sweep (ladder, leave-one-out, reward ablation) into a run directory.
+
+``run_sweep(sweep, base, run_dir, seeds, ...)`` trains each variant's seeds as one vmapped
+program (:mod:`s2d_jax.sweep.programs`), evaluates them on ``base.eval.splits`` and writes
+``variants/<name>.json`` (per seed and split: NE, SR, OSR, SPL, SPLc, nDTW, SDTW; the
+training curves; wall times; traces and XLA compilations) with its parameters beside it
+(``variants/<name>/params``, stacked over seeds). A finished variant is never recomputed:
+``--resume`` skips it, and a variant of another run directory (``reuse``) with the same
+fingerprint (the same configuration, seeds, stages and reward) is copied instead of
+trained. Then :mod:`s2d_jax.sweep.report` writes ``sweep.json``, ``sweep.md`` and the plots.
+
+Units of work: a variant with its own BC (and GRPO after it, the leave-one-out rows), or a
+group of GRPO variants that start from one BC variant with the same model: their
+variants × seeds members train side by side in one compiled GRPO program (the reward
+weights are traced knobs). The frozen image–text encoder of the GRPO reward is trained once
+per sweep (the first seed's CLIP key) and shared by every GRPO row.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s2d_jax.configs import TrainConfig, apply_overrides, to_dict
+from s2d_jax.envs import language, splits
+from s2d_jax.envs.metrics import summarize
+from s2d_jax.rl import checkpoint, clip
+from s2d_jax.rl.tracing import count_compiles
+from s2d_jax.rl.train import make_train, static_config
+from s2d_jax.sweep import programs as P
+from s2d_jax.sweep.variants import Sweep, Variant
+
+
+def variant_config(base: TrainConfig, v: Variant) -> TrainConfig:
+    return apply_overrides(base, v.model_overrides)
+
+
+def _hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=float).encode()).hexdigest()[:16]
+
+
+def fingerprints(sweep: Sweep, base: TrainConfig, seeds) -> dict[str, str]:
+    """Computation identity of every variant (independent of its name and label)."""
+    bc_fp, out = {}, {}
+    for v in sweep.variants:
+        cfg = to_dict(variant_config(base, v))
+        bc_fp[v.name] = _hash(["bc", cfg, list(seeds)]) if v.bc else bc_fp[v.bc_from]
+        out[v.name] = _hash([bc_fp[v.name], v.grpo, sorted(v.reward), cfg, list(seeds)])
+    return out
+
+
+class Runner:
+    """State of one sweep run: its directory, trainers by static config, the frozen ψ."""
+
+    def __init__(self, sweep: Sweep, base: TrainConfig, run_dir: str, seeds, resume: bool,
+                 reuse=(), progress: bool = True, chunk: int = 0):
+        self.sweep, self.base, self.run_dir = sweep, base, run_dir
+        self.seeds, self.progress, self.chunk = [int(s) for s in seeds], progress, chunk
+        self.reuse = list(reuse)
+        self.fp = fingerprints(sweep, base, self.seeds)
+        self._programs: dict = {}
+        self._clip = None
+        vdir = os.path.join(run_dir, "variants")
+        if not resume and os.path.isdir(vdir) and os.listdir(vdir):
+            raise ValueError(f"run directory {run_dir} already holds finished variants; pass "
+                             "--resume to continue it or choose another --run-dir")
+        os.makedirs(vdir, exist_ok=True)
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(to_dict(base), f, indent=2, default=float)
+
+    # ------------------------------------------------------------------ storage
+    def _json_path(self, name: str, root: str | None = None) -> str:
+        return os.path.join(root or self.run_dir, "variants", f"{name}.json")
+
+    def _params_path(self, name: str, what: str = "params") -> str:
+        return os.path.join(self.run_dir, "variants", name, what)
+
+    def load(self, name: str) -> dict | None:
+        """The finished variant's record, or None; another configuration's stops the run."""
+        path = self._json_path(name)
+        if not os.path.exists(path):
+            return None
+        with open(path) as f:
+            rec = json.load(f)
+        if rec.get("fingerprint") != self.fp[name]:
+            raise ValueError(f"{path} was written by another configuration or seed list "
+                             f"(fingerprint {rec.get('fingerprint')} != {self.fp[name]}); "
+                             "use another --run-dir")
+        return rec
+
+    def _try_reuse(self, name: str) -> dict | None:
+        """Copy a variant with the same fingerprint from a ``reuse`` run directory."""
+        for root in self.reuse:
+            vdir = os.path.join(root, "variants")
+            for fn in sorted(os.listdir(vdir)) if os.path.isdir(vdir) else ():
+                if not fn.endswith(".json"):
+                    continue
+                with open(os.path.join(vdir, fn)) as f:
+                    rec = json.load(f)
+                if rec.get("fingerprint") == self.fp[name]:
+                    src = os.path.join(vdir, fn[:-5])
+                    if os.path.isdir(src):
+                        shutil.copytree(src, os.path.join(self.run_dir, "variants", name),
+                                        dirs_exist_ok=True)
+                    rec = dict(rec, name=name, label=self.sweep.variant(name).label,
+                               reused_from=os.path.join(root, "variants", fn[:-5]))
+                    self._write(name, rec)
+                    return rec
+        return None
+
+    def _write(self, name: str, rec: dict) -> None:
+        path = self._json_path(name)
+        with open(path + ".tmp", "w") as f:
+            json.dump(rec, f, indent=1, default=float)
+        os.replace(path + ".tmp", path)  # atomic: a killed run never leaves half a record
+
+    def _save_params(self, name: str, what: str, params) -> None:
+        n = len(jax.tree.leaves(params)[0])
+        checkpoint.save_params(self._params_path(name, what),
+                               {"params": params, "meta": {"members": np.int32(n)}})
+
+    def load_params(self, name: str, progs: P.Programs, what: str = "params"):
+        """[S] the variant's stacked parameters (``what``: "params" or "bc_params")."""
+        path = self._params_path(name, what)
+        if what == "bc_params" and not os.path.isdir(path):
+            path = self._params_path(name, "params")  # a BC-only variant: its params are BC's
+        shapes = jax.eval_shape(progs.init_params, P.seed_keys(self.seeds, "init"))
+        like = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        want = {"params": like, "meta": {"members": np.int32(len(self.seeds))}}
+        return P.uncommitted(checkpoint.load_params(path, want, f"variant {name!r}")["params"])
+
+    # ------------------------------------------------------------------ pieces
+    def programs(self, cfg: TrainConfig) -> P.Programs:
+        key = static_config(cfg)
+        if key not in self._programs:
+            self._programs[key] = P.make_programs(make_train(cfg))
+        return self._programs[key]
+
+    def clip_params(self):
+        """The sweep's frozen ψ_I, ψ_T (trained once, kept in ``clip/``)."""
+        if self._clip is None:
+            cfg, path = self.base, os.path.join(self.run_dir, "clip")
+            cam = cfg.env.camera
+            like = clip.init_clip(jax.random.PRNGKey(0), cfg.clip,
+                                  language.default_vocabulary().size, (cam.height, cam.width),
+                                  cfg.env.task.max_tokens)
+            if os.path.isdir(path):
+                self._clip = P.uncommitted(clip.load_clip(path, like))
+            else:
+                if self.progress:
+                    print(f"clip: training the frozen image-text encoder ({cfg.clip.steps} "
+                          "steps, shared by every GRPO row)")
+                key = P.seed_keys(self.seeds[:1], "clip")[0]
+                self._clip, _ = clip.train_clip(key, cfg.env, cfg.clip)
+                clip.save_clip(path, self._clip)
+        return self._clip
+
+    def evaluate(self, progs: P.Programs, params, cfg: TrainConfig, reps: int = 1) -> list:
+        """Per member (reps × seeds, member-major) {split: summary} of the greedy policy."""
+        out = [{} for _ in range(reps * len(self.seeds))]
+        k_eval = P.tile(P.seed_keys(self.seeds, "eval"), reps)
+        for split in cfg.eval.splits:
+            episodes = splits.make_split(split, cfg.eval.episodes, cfg.env)
+            keys = P.fold(k_eval, splits.SPLITS.index(split))
+            per = P.map_chunks(lambda p, k: progs.evaluate(p, episodes, k), len(out),
+                               self.chunk, params, keys)
+            per = jax.device_get(per)
+            for n in range(len(out)):
+                out[n][split] = summarize(jax.tree.map(lambda x, n=n: x[n], per))
+        return out
+
+    # ------------------------------------------------------------------ units
+    def train_bc(self, progs: P.Programs, cfg: TrainConfig, desc: str):
+        params0 = progs.init_params(P.seed_keys(self.seeds, "init"))
+        k_bc = P.seed_keys(self.seeds, "bc")
+        state, curves = P.run_stage(progs.bc_step, progs.bc_init(params0, k_bc), k_bc,
+                                    cfg.bc.steps, f"{desc} bc", self.progress, show="bc/loss")
+        return state.params, curves
+
+    def train_grpo(self, progs: P.Programs, cfg: TrainConfig, bc_params, rewards, desc: str):
+        """GRPO for members (reward r, seed s), r-major: [R·S] params and curves."""
+        reps = len(rewards)
+        knobs = P.knobs_for(progs.trainer, [r for r in rewards for _ in self.seeds])
+        k_grpo = P.tile(P.seed_keys(self.seeds, "grpo"), reps)
+        clip_params = self.clip_params()
+
+        def train(params, keys, kn):
+            state = progs.grpo_init(params, clip_params, keys)
+            state, curves = P.run_stage(progs.grpo_step, state, keys, cfg.grpo.iterations,
+                                        f"{desc} grpo", self.progress, args=(kn,),
+                                        show="train/return")
+            return state.params, curves
+
+        return P.map_chunks(train, reps * len(self.seeds), self.chunk,
+                            P.tile(bc_params, reps), k_grpo, knobs)
+
+    def run_unit(self, unit: list[Variant]) -> None:
+        """Train, evaluate and record one unit (a variant, or a GRPO group)."""
+        v0 = unit[0]
+        cfg = variant_config(self.base, v0)
+        progs = self.programs(cfg)
+        desc = v0.name if len(unit) == 1 else "+".join(v.name for v in unit)
+        wall, curves = {}, {}
+        with count_compiles() as compiles:
+            t0 = time.perf_counter()
+            if v0.bc:
+                bc_params, curves["bc"] = self.train_bc(progs, cfg, desc)
+                jax.block_until_ready(bc_params)
+                wall["bc"] = time.perf_counter() - t0
+            else:
+                bc_params = self.load_params(v0.bc_from, progs, "bc_params")
+            params, reps = bc_params, 1
+            if v0.grpo:
+                t1 = time.perf_counter()
+                params, curves["grpo"] = self.train_grpo(
+                    progs, cfg, bc_params, [dict(v.reward) for v in unit], desc)
+                jax.block_until_ready(params)
+                wall["grpo"] = time.perf_counter() - t1
+                reps = len(unit)
+            t2 = time.perf_counter()
+            evals = self.evaluate(progs, params, cfg, reps)
+            wall["eval"] = time.perf_counter() - t2
+        s = len(self.seeds)
+        for r, v in enumerate(unit):
+            sl = slice(r * s, (r + 1) * s)
+            mine = P.take(params, sl)
+            if v0.grpo and v0.bc:
+                self._save_params(v.name, "bc_params", bc_params)
+            self._save_params(v.name, "params", mine)
+            rec = {"name": v.name, "label": v.label, "fingerprint": self.fp[v.name],
+                   "seeds": self.seeds, "switches": dict(v.switches), "reward": dict(v.reward),
+                   "stages": (["bc"] if v.bc else [f"bc from {v.bc_from}"])
+                   + (["grpo"] if v.grpo else []),
+                   "group": [u.name for u in unit], "members": len(unit) * s,
+                   "eval": {str(seed): evals[r * s + i] for i, seed in enumerate(self.seeds)},
+                   "curves": {st: {k: np.asarray(c)[sl if st == "grpo" else slice(None)]
+                                   .tolist() for k, c in cs.items()}
+                              for st, cs in curves.items()},
+                   "wall_s": {k: round(t, 2) for k, t in wall.items()},
+                   "traces": progs.traces.as_dict(), "compiles": dict(compiles)}
+            self._write(v.name, rec)
+            if self.progress:
+                sr = [rec["eval"][str(x)][cfg.eval.splits[-1]]["sr"] for x in self.seeds]
+                print(f"{v.name}: {cfg.eval.splits[-1]} SR {np.mean(sr):.1f} ± "
+                      f"{np.std(sr):.1f} over seeds {self.seeds} "
+                      f"({', '.join(f'{k} {t:.0f} s' for k, t in wall.items())})", flush=True)
+
+    def units(self) -> list[list[Variant]]:
+        """Variants in order, consecutive GRPO variants from one BC source grouped."""
+        out: list[list[Variant]] = []
+        for v in self.sweep.variants:
+            prev = out[-1][-1] if out else None
+            if (prev is not None and not v.bc and not prev.bc and v.grpo and prev.grpo
+                    and v.bc_from == prev.bc_from and v.switches == prev.switches):
+                out[-1].append(v)
+            else:
+                out.append([v])
+        return out
+
+    def run(self) -> dict[str, dict]:
+        records = {}
+        for unit in self.units():
+            todo = []
+            for v in unit:
+                rec = self.load(v.name) or self._try_reuse(v.name)
+                if rec is None:
+                    todo.append(v)
+                else:
+                    records[v.name] = rec
+                    if self.progress:
+                        print(f"{v.name}: finished earlier, not recomputed")
+            if todo:
+                self.run_unit(todo)
+                for v in todo:
+                    records[v.name] = self.load(v.name)
+        return records
+
+
+def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
+              resume: bool = False, reuse=(), progress: bool = True, chunk: int = 0,
+              meta: dict | None = None) -> dict:
+    """Run ``sweep`` (module docstring) and write its report; returns the sweep record.
+    ``meta`` (e.g. the preset's name and the command) is copied into ``sweep.json``."""
+    from s2d_jax.sweep import report
+
+    t0 = time.perf_counter()
+    runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk)
+    records = runner.run()
+    rows = [report.row(v.name, v.label, dict(v.paper), records[v.name]) for v in sweep.variants]
+    result = report.sweep_record(sweep.kind, sweep.title, sweep.note, base, runner.seeds, rows,
+                                 wall_s=time.perf_counter() - t0, meta=meta)
+    report.write_outputs(run_dir, result)
+    return result
+
+
+__all__ = ["run_sweep", "Runner", "fingerprints", "variant_config"]
