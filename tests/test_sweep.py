@@ -17,15 +17,11 @@ import subprocess
 import sys
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments import sweep as cli
-from s2d_jax.envs import splits
-from s2d_jax.envs.metrics import summarize
-from s2d_jax.experiment import stage_keys
 from s2d_jax.rl.tracing import count_compiles
 from s2d_jax.sweep import programs as P
 from s2d_jax.sweep import variants as V
@@ -39,20 +35,25 @@ def _json(path):
         return json.load(f)
 
 
-def _cli(args: list[str]) -> float:
-    """Run ``python -m experiments.sweep ARGS`` in a subprocess; returns its wall time."""
-    cache = os.environ["S2D_TEST_COMPILE_CACHE"]  # set by tests/conftest.py
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run(args: list[str]) -> float:
+    """Run ``python ARGS`` in a subprocess with the flags of the module docstring."""
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
                           + " --xla_backend_optimization_level=0").strip())
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "experiments.sweep"] + args
-                          + ["--compile-cache", cache], cwd=root, env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run([sys.executable] + args, cwd=ROOT, env=env, capture_output=True,
+                          text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return time.perf_counter() - t0
+
+
+def _cli(args: list[str]) -> float:
+    cache = os.environ["S2D_TEST_COMPILE_CACHE"]  # set by tests/conftest.py
+    return _run(["-m", "experiments.sweep"] + args + ["--compile-cache", cache])
 
 
 @pytest.fixture(scope="session")
@@ -73,12 +74,14 @@ def robust(tiny, tmp_path_factory):
     return run_dir
 
 
-def _params(run_dir, name, like):
-    from s2d_jax.rl import checkpoint
-
-    want = {"params": P.stack([like] * len(SEEDS)), "meta": {"members": np.int32(len(SEEDS))}}
-    return checkpoint.load_params(os.path.join(run_dir, "variants", name, "params"), want,
-                                  name)["params"]
+@pytest.fixture(scope="session")
+def reference(tiny, tmp_path_factory):
+    """tests/scripts/sweep_reference.py's seeds one by one (a dict of arrays)."""
+    out = str(tmp_path_factory.mktemp("sweep") / "reference.npz")
+    wall = _run([os.path.join(ROOT, "tests", "scripts", "sweep_reference.py"), tiny[0], out,
+                 os.environ["S2D_TEST_COMPILE_CACHE"]])
+    print(f"seeds one by one (BC + evaluations): {wall:.0f} s")
+    return dict(np.load(out))
 
 
 def test_tiny_sweep_writes_every_output(tiny):
@@ -131,38 +134,30 @@ def test_zero_weights_remove_exactly_their_terms(tiny):
     assert np.abs(first(comp, "reward/progress")).max() > 0  # the removed term was there
 
 
-def test_vmapped_seeds_equal_seeds_one_by_one(tiny, smoke_trainer, smoke_config):
+def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
     """The BC policy of each seed, trained inside the vmapped program, equals the trainer's
     own step run for that seed alone with the main job's keys, and so does its evaluation."""
-    run_dir = tiny[0]
-    like = smoke_trainer.init_params(stage_keys(0)[1])
-    swept = _params(run_dir, "bc", like)
-    rec = _json(os.path.join(run_dir, "variants", "bc.json"))
-    episodes = splits.make_split("val_unseen", smoke_config.eval.episodes, smoke_config.env)
+    rec = _json(os.path.join(tiny[0], "variants", "bc.json"))
     for n, seed in enumerate(SEEDS):
-        _, k_init, k_bc, _, k_eval = stage_keys(seed)
-        state = smoke_trainer.bc_init(smoke_trainer.init_params(k_init), k_bc)
-        losses = []
-        for i in range(smoke_config.bc.steps):
-            state, m = smoke_trainer.bc_step(state, jax.random.fold_in(k_bc, i))
-            losses.append(float(m["bc/loss"]))
-        np.testing.assert_allclose(rec["curves"]["bc"]["bc/loss"][n], losses, rtol=1e-5)
-        for a, b in zip(jax.tree.leaves(P.take(swept, n)), jax.tree.leaves(state.params)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
-        per = smoke_trainer.evaluate(state.params, episodes,
-                                     jax.random.fold_in(k_eval, splits.SPLITS.index("val_unseen")))
-        one = summarize(jax.device_get(per))
+        np.testing.assert_allclose(rec["curves"]["bc"]["bc/loss"][n], reference[f"bc_loss_{n}"],
+                                   rtol=1e-5)
+        leaves = sorted(k for k in reference if k.startswith(f"one_{n}_"))
+        assert leaves
+        for k in leaves:
+            np.testing.assert_allclose(reference["swept" + k[3:]], reference[k], rtol=1e-4,
+                                       atol=1e-5)
+        one = json.loads(str(reference[f"eval_bc_{n}"]))
         got = rec["eval"][str(seed)]["val_unseen"]
-        for k in ("sr", "osr"):
+        for k in ("sr", "osr", "spl"):
             assert got[k] == pytest.approx(one[k], abs=1e-6)
         assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
 
 
-def test_robustness_clean_equals_plain_evaluation(tiny, robust, smoke_trainer, smoke_config):
+def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
     res = _json(os.path.join(robust, "sweep.json"))
     assert len(res["rows"]) == len(V.NOISE_GRID) >= 12 and res["kind"] == "robust"
     assert os.path.exists(os.path.join(robust, "plots", "noise.png"))
-    assert os.path.exists(os.path.join(robust, "sweep.md"))
+    assert "image_sigma=0.2" in open(os.path.join(robust, "sweep.md")).read()
     clean = res["rows"][0]
     assert clean["name"] == "clean" and clean["compiles"]["jit(evaluate_noise)"] == 1
     assert clean["traces"]["evaluate_noise"] == 1
@@ -170,12 +165,8 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, smoke_trainer, s
     swept = _json(os.path.join(tiny[0], "variants", "composite.json"))["eval"]
     assert clean["per_seed"] == swept
     # the trainer's plain evaluation, one seed at a time
-    params = _params(tiny[0], "composite", smoke_trainer.init_params(stage_keys(0)[1]))
-    episodes = splits.make_split("val_unseen", smoke_config.eval.episodes, smoke_config.env)
     for n, seed in enumerate(SEEDS):
-        key = jax.random.fold_in(stage_keys(seed)[4], splits.SPLITS.index("val_unseen"))
-        one = summarize(jax.device_get(smoke_trainer.evaluate(P.take(params, n), episodes,
-                                                              key)))
+        one = json.loads(str(reference[f"eval_composite_{n}"]))
         got = clean["per_seed"][str(seed)]["val_unseen"]
         for k in ("sr", "osr", "spl"):
             assert got[k] == pytest.approx(one[k], abs=1e-6)

@@ -102,6 +102,17 @@ def _paper_table(result: dict, first: str = "Variant") -> list[str]:
     return lines
 
 
+MAIN_PROGRAMS = ("bc_step", "grpo_step", "evaluate", "evaluate_noise")
+
+
+def _compiles(counts: dict) -> str:
+    """The main programs' XLA compilations, then how many small ones (eager ops) beside."""
+    main = [f"{k[4:-1]} {v}" for k, v in sorted(counts.items())
+            if k[4:-1] in MAIN_PROGRAMS]
+    rest = sum(v for k, v in counts.items() if k[4:-1] not in MAIN_PROGRAMS)
+    return ", ".join(main + ([f"{rest} small"] if rest else []))
+
+
 def markdown(result: dict) -> str:
     head = headline_split(result)
     first = "Noise setting" if result["kind"] == "robust" else "Variant"
@@ -125,7 +136,7 @@ def markdown(result: dict) -> str:
         w = ", ".join(f"{k} {v:.0f}" for k, v in r.get("wall_s", {}).items())
         if r.get("reused_from"):
             w = f"copied from {r['reused_from']}"
-        comp = ", ".join(f"{k} {v}" for k, v in sorted(r.get("compiles", {}).items()))
+        comp = _compiles(r.get("compiles", {}))
         lines.append(f"| {r['label']} | {w} | {comp or '–'} |")
     return "\n".join(lines) + "\n"
 

@@ -169,7 +169,7 @@ class Runner:
         for split in cfg.eval.splits:
             episodes = splits.make_split(split, cfg.eval.episodes, cfg.env)
             keys = P.fold(k_eval, splits.SPLITS.index(split))
-            per = P.map_chunks(lambda p, k: progs.evaluate(p, episodes, k), len(out),
+            per = P.map_chunks(lambda p, k, e=episodes: progs.evaluate(p, e, k), len(out),
                                self.chunk, params, keys)
             per = jax.device_get(per)
             for n in range(len(out)):
@@ -219,6 +219,10 @@ class Runner:
             params, reps = bc_params, 1
             if v0.grpo:
                 t1 = time.perf_counter()
+                if self._clip is None:
+                    self.clip_params()
+                    wall["clip"] = time.perf_counter() - t1
+                    t1 = time.perf_counter()
                 params, curves["grpo"] = self.train_grpo(
                     progs, cfg, bc_params, [dict(v.reward) for v in unit], desc)
                 jax.block_until_ready(params)

@@ -1,0 +1,63 @@
+"""Seeds one by one, for tests/test_sweep.py: the trainer's own (unvmapped) BC step and
+evaluation for each seed of a finished smoke sweep, with the main job's keys.
+
+    python tests/scripts/sweep_reference.py SWEEP_RUN_DIR OUT.npz CACHE_DIR
+
+Writes, per seed n: ``bc_loss_<n>`` [steps]; the leaves of that seed's BC parameters as
+trained alone (``one_<n>_<i>``) and as the sweep stored them (``swept_<n>_<i>``); the
+val_unseen summaries of the alone-trained BC policy (``eval_bc_<n>``) and of the sweep's
+``composite`` policy (``eval_composite_<n>``) by the plain, unvmapped evaluation, as JSON.
+It runs with the flags of the sweep's own subprocess, so both see the same compiler.
+"""
+
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+
+def main(run_dir: str, out: str, cache: str) -> None:
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    from s2d_jax.configs import from_dict
+    from s2d_jax.envs import splits
+    from s2d_jax.envs.metrics import summarize
+    from s2d_jax.experiment import stage_keys
+    from s2d_jax.rl import checkpoint
+    from s2d_jax.rl.train import make_train
+    from s2d_jax.sweep import programs as P
+
+    with open(os.path.join(run_dir, "config.json")) as f:
+        cfg = from_dict(json.load(f))
+    with open(os.path.join(run_dir, "variants", "bc.json")) as f:
+        seeds = json.load(f)["seeds"]
+    trainer = make_train(cfg)
+    like = trainer.init_params(stage_keys(seeds[0])[1])
+    want = {"params": P.stack([like] * len(seeds)), "meta": {"members": np.int32(len(seeds))}}
+    load = lambda name: P.uncommitted(checkpoint.load_params(
+        os.path.join(run_dir, "variants", name, "params"), want, name)["params"])
+    swept_bc, swept_comp = load("bc"), load("composite")
+    episodes = splits.make_split("val_unseen", cfg.eval.episodes, cfg.env)
+    res = {}
+    for n, seed in enumerate(seeds):
+        _, k_init, k_bc, _, k_eval = stage_keys(seed)
+        state = trainer.bc_init(trainer.init_params(k_init), k_bc)
+        losses = []
+        for i in range(cfg.bc.steps):
+            state, m = trainer.bc_step(state, jax.random.fold_in(k_bc, i))
+            losses.append(float(m["bc/loss"]))
+        res[f"bc_loss_{n}"] = np.asarray(losses)
+        for i, (a, b) in enumerate(zip(jax.tree.leaves(state.params),
+                                       jax.tree.leaves(P.take(swept_bc, n)))):
+            res[f"one_{n}_{i}"], res[f"swept_{n}_{i}"] = np.asarray(a), np.asarray(b)
+        key = jax.random.fold_in(k_eval, splits.SPLITS.index("val_unseen"))
+        for name, params in (("bc", state.params), ("composite", P.take(swept_comp, n))):
+            per = jax.device_get(trainer.evaluate(params, episodes, key))
+            res[f"eval_{name}_{n}"] = np.asarray(json.dumps(summarize(per)))
+    np.savez(out, **res)
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:4])
