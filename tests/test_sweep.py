@@ -6,9 +6,10 @@ variants × 2 seeds, one vmapped GRPO program), then the robustness grid on its 
 variant. The other tests read what they wrote, and compare with the session's smoke
 trainer (tests/conftest.py: the same static configuration) run member by member.
 
-The subprocesses compile with XLA's CPU backend optimisation at level 0 (about half the
-compile time of the GRPO step on 2 cores; the programs are tiny, so running them slower
-costs little) and share the session's persistent compilation cache.
+The subprocesses compile with XLA's CPU backend optimisation at level 1 and share the
+session's persistent compilation cache. On 2 shared cores the tiny sweep took 235 s from an
+empty cache and 61 s from a warm one at level 1 (level 0: 185 s and 136 s, its programs
+run that much slower; the default level 3: over 300 s cold, the GRPO step alone ~150 s).
 """
 
 import json
@@ -43,7 +44,7 @@ def _run(args: list[str]) -> float:
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
-                          + " --xla_backend_optimization_level=0").strip())
+                          + " --xla_backend_optimization_level=1").strip())
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable] + args, cwd=ROOT, env=env, capture_output=True,
                           text=True)
@@ -143,9 +144,13 @@ def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
                                    rtol=1e-5)
         leaves = sorted(k for k in reference if k.startswith(f"one_{n}_"))
         assert leaves
+        # Adam divides by √v: a float-rounding difference in a near-zero gradient (the two
+        # programs reduce in other orders) moves that parameter by up to ~lr, so parameters
+        # agree to the update scale (lr 3e-3 at a tenth during warm-up, 4 steps), the loss
+        # curve and the evaluation exactly.
         for k in leaves:
-            np.testing.assert_allclose(reference["swept" + k[3:]], reference[k], rtol=1e-4,
-                                       atol=1e-5)
+            np.testing.assert_allclose(reference["swept" + k[3:]], reference[k], rtol=1e-3,
+                                       atol=2e-4)
         one = json.loads(str(reference[f"eval_bc_{n}"]))
         got = rec["eval"][str(seed)]["val_unseen"]
         for k in ("sr", "osr", "spl"):

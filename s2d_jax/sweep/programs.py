@@ -87,7 +87,9 @@ def make_programs(trainer: Trainer) -> Programs:
     traces = TraceCounter()
 
     def jit(name, fn, **kw):
-        return jax.jit(traces.counted(name, fn), **kw)
+        fn = traces.counted(name, fn)
+        fn.__name__ = fn.__qualname__ = name  # the XLA program's name: jit(<name>)
+        return jax.jit(fn, **kw)
 
     def init_params(keys):
         # The trainer's own jitted init, member by member: exactly the main job's θ_0.
