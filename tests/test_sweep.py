@@ -236,3 +236,24 @@ def test_map_chunks_pads_to_one_shape():
     out = P.map_chunks(fn, 5, 2, jnp.arange(5.0))
     np.testing.assert_array_equal(out["y"], np.arange(5.0) * 2)
     assert set(shapes) == {(2,)}
+
+
+def test_reuse_copies_the_same_computation_and_resume_refuses_another(tmp_path):
+    from s2d_jax.configs import preset
+    from s2d_jax.sweep.runner import Runner, fingerprints
+
+    base = preset("smoke")
+    other = tmp_path / "ladder" / "variants"
+    (other / "loc" / "params").mkdir(parents=True)
+    (other / "loc" / "params" / "leaf").write_text("x")
+    fp = fingerprints(V.SWEEPS["ladder"], base, SEEDS)["loc"]
+    (other / "loc.json").write_text(json.dumps({"fingerprint": fp, "eval": {}}))
+    run = Runner(V.SWEEPS["reward"].select(("basic",)), base, str(tmp_path / "r"), SEEDS,
+                 resume=False, reuse=[str(tmp_path / "ladder")], progress=False)
+    rec = run._try_reuse("bc")
+    assert rec["name"] == "bc" and rec["reused_from"].endswith("loc")
+    assert (tmp_path / "r" / "variants" / "bc" / "params" / "leaf").read_text() == "x"
+    assert run.load("bc")["fingerprint"] == fp and run._try_reuse("basic") is None
+    (tmp_path / "r" / "variants" / "basic.json").write_text(json.dumps({"fingerprint": "0"}))
+    with pytest.raises(ValueError, match="another configuration"):
+        run.load("basic")
