@@ -13,6 +13,9 @@ robust: a trained run (a sweep run directory, or a main-job run directory) under
 noise, pose drift and detector miss / label noise, every level in one compiled evaluation.
 
 The benchmark is the preset's env (openfly-synth, or aerialvln-synth for its presets).
+Perception is the preset's (learned by default: one detector trained per sweep, from the
+first seed's detect key, shared by every row and kept in detect/; --set perception=oracle
+for the simulator's exact labels); robust evaluates with the source's own detector.
 Outputs in --run-dir (default runs/sweep-<kind>-<preset>): sweep.json, sweep.md,
 plots/sr_bars.png or plots/noise.png, variants/<name>.json (one a finished variant: --resume
 skips it) with its parameters beside it. --reuse DIR copies finished variants of another

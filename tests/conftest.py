@@ -7,6 +7,9 @@ trainer (``smoke_trainer``), its compiled steps included.
 """
 
 import os
+import shutil
+import subprocess
+import sys
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -21,27 +24,54 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def pytest_configure(config):
-    """Start the sharded-step subprocess at once: it compiles on the second core while the
-    rest of the suite runs, and ``tests/test_sharding.py`` collects its result."""
-    import subprocess
-    import sys
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-    if not any("test_sharding" in str(a) for a in config.args) and config.args not in (
-            [], [os.getcwd()], ["tests"]):
-        return
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    script = os.path.join(root, "tests", "scripts", "sharded_step.py")
-    config._sharded_step = subprocess.Popen(
-        [sys.executable, script, CACHE_DIR], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, cwd=root, env=env)
+
+def _selects(config, module: str) -> bool:
+    """Whether the session's arguments name ``module`` or the whole tests directory."""
+    whole = {os.path.realpath(p) for p in (ROOT, os.path.join(ROOT, "tests"))}
+    args = [str(a).split("::")[0] for a in config.args]
+    return not args or any(module in a or os.path.realpath(a) in whole for a in args)
+
+
+def start_script(script: str, *args: str, stdout=subprocess.PIPE, stderr=subprocess.PIPE):
+    """``python tests/scripts/<script> ARGS`` in the background, the repository on its path."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "scripts", script),
+                             *args], stdout=stdout, stderr=stderr, text=True, cwd=ROOT,
+                            env=env)
+
+
+def start_sweep_runs() -> tuple:
+    """(process, output directory) of tests/scripts/sweep_runs.py, its output in files
+    there (a pipe nobody reads for minutes would fill and stop it)."""
+    out = tempfile.mkdtemp(prefix="s2d_sweep_runs_")
+    log = lambda name: open(os.path.join(out, name), "w")
+    return start_script("sweep_runs.py", out, CACHE_DIR, stdout=log("stdout.txt"),
+                        stderr=log("stderr.txt")), out
+
+
+def pytest_configure(config):
+    """Start the subprocesses of the slow subprocess tests at once: they compile on the
+    second core while the rest of the suite runs, and their tests collect the results —
+    the sharded steps (``tests/test_sharding.py``) and the tiny sweeps
+    (``tests/test_sweep.py``)."""
+    if _selects(config, "test_sharding"):
+        config._sharded_step = start_script("sharded_step.py", CACHE_DIR)
+    if _selects(config, "test_sweep"):
+        config._sweep_runs = start_sweep_runs()
 
 
 def pytest_unconfigure(config):
     proc = getattr(config, "_sharded_step", None)
     if proc is not None and proc.poll() is None:
         proc.kill()
+    runs = getattr(config, "_sweep_runs", None)
+    if runs is not None:
+        if runs[0].poll() is None:
+            runs[0].kill()
+            runs[0].wait()
+        shutil.rmtree(runs[1], ignore_errors=True)
 
 
 # The smoke preset with one evaluation split: the configuration of tests/test_main_job.py and

@@ -1,22 +1,26 @@
-"""The sweeps (s2d_jax/sweep, experiments/sweep.py) on the smoke preset.
+"""The sweeps (s2d_jax/sweep, experiments/sweep.py) on the smoke preset, learned perception.
 
-One tiny reward sweep for the session, through the CLI in a subprocess: the BC policy "bc"
-(2 seeds, one vmapped BC program), then "basic" and "composite" GRPO side by side (2
-variants × 2 seeds, one vmapped GRPO program), then the robustness grid on its "composite"
-variant. The other tests read what they wrote, and compare with the session's smoke
-trainer (tests/conftest.py: the same static configuration) run member by member.
+One tiny reward sweep for the session (tests/scripts/sweep_runs.py, a fresh process that
+tests/conftest.py starts when the session starts, so that it compiles while the rest of
+the suite runs): the BC policy "bc" (2 seeds, one vmapped BC program), then "basic" and
+"composite" GRPO side by side (2 variants × 2 seeds, one vmapped GRPO program), all through
+the sweep's one frozen detector; then the robustness grid on its "composite" variant, and
+the trainer's own steps and evaluation for each seed alone (tests/scripts/sweep_reference.py).
+The tests read what it wrote.
 
-The subprocesses compile with XLA's CPU backend optimisation at level 1 and share the
-session's persistent compilation cache. On 2 shared cores the tiny sweep took 235 s from an
-empty cache and 61 s from a warm one at level 1 (level 0: 185 s and 136 s, its programs
-run that much slower; the default level 3: over 300 s cold, the GRPO step alone ~150 s).
+It compiles with XLA's CPU backend optimisation at level 1 (level 0's programs run slower
+than they compile faster; the default level 3 took over 300 s for the GRPO step alone on 2
+cores) and shares the session's persistent compilation cache. `pytest tests/test_sweep.py`
+alone on 2 shared cores (load 4-7 from other work): 6.5-7.6 min from an empty cache (the
+sweep 275 s, robust 31 s, reference 124 s), 1.9 min from a warm one; in the whole suite
+that time overlaps with the other modules.
 """
 
 import json
 import os
 import subprocess
 import sys
-import time
+import tempfile
 
 import jax.numpy as jnp
 import numpy as np
@@ -28,7 +32,8 @@ from s2d_jax.sweep import programs as P
 from s2d_jax.sweep import variants as V
 
 SEEDS = (0, 1)
-ARGS = ["--preset", "smoke", "--seeds", "2", "--set", "eval.splits=val_unseen", "--no-progress"]
+EPISODES = 4  # eval.episodes of tests/scripts/sweep_runs.py
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _json(path):
@@ -36,78 +41,77 @@ def _json(path):
         return json.load(f)
 
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _run(args: list[str]) -> float:
-    """Run ``python ARGS`` in a subprocess with the flags of the module docstring."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
-                          + " --xla_backend_optimization_level=1").strip())
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable] + args, cwd=ROOT, env=env, capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return time.perf_counter() - t0
-
-
-def _cli(args: list[str]) -> float:
-    cache = os.environ["S2D_TEST_COMPILE_CACHE"]  # set by tests/conftest.py
-    return _run(["-m", "experiments.sweep"] + args + ["--compile-cache", cache])
+@pytest.fixture(scope="session")
+def runs(request):
+    """The output directory of tests/scripts/sweep_runs.py once it has finished (started by
+    tests/conftest.py at session start, or here when the session did not select this
+    module by name)."""
+    started = getattr(request.config, "_sweep_runs", None)
+    if started is None:
+        out = tempfile.mkdtemp(prefix="s2d_sweep_runs_")
+        log = lambda name: open(os.path.join(out, name), "w")
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        proc = subprocess.Popen(
+            [sys.executable, os.path.join(ROOT, "tests", "scripts", "sweep_runs.py"), out,
+             os.environ["S2D_TEST_COMPILE_CACHE"]], stdout=log("stdout.txt"),
+            stderr=log("stderr.txt"), cwd=ROOT, env=env)
+        request.config._sweep_runs = started = (proc, out)  # conftest's unconfigure cleans up
+    proc, out = started
+    rc = proc.wait(timeout=1200)
+    if rc != 0:
+        with open(os.path.join(out, "stderr.txt")) as f:
+            pytest.fail(f"tests/scripts/sweep_runs.py exited {rc}:\n{f.read()[-4000:]}")
+    print(f"sweep runs (wall s): {_json(os.path.join(out, 'timings.json'))}")
+    return out
 
 
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    """(run_dir, wall seconds) of the tiny reward sweep."""
-    run_dir = str(tmp_path_factory.mktemp("sweep") / "reward")
-    wall = _cli(["reward", "--rows", "basic,composite", "--run-dir", run_dir] + ARGS)
-    print(f"tiny reward sweep (bc + 2 GRPO variants x 2 seeds): {wall:.0f} s")
-    return run_dir, wall
+def tiny(runs):
+    """The tiny reward sweep's run directory."""
+    return os.path.join(runs, "reward")
 
 
 @pytest.fixture(scope="session")
-def robust(tiny, tmp_path_factory):
-    run_dir = str(tmp_path_factory.mktemp("sweep") / "robust")
-    wall = _cli(["robust", "--source", tiny[0], "--variant", "composite", "--run-dir",
-                 run_dir, "--no-progress"])
-    print(f"robustness grid ({len(V.NOISE_GRID)} settings x 2 seeds): {wall:.0f} s")
-    return run_dir
+def robust(runs):
+    return os.path.join(runs, "robust")
 
 
 @pytest.fixture(scope="session")
-def reference(tiny, tmp_path_factory):
+def reference(runs):
     """tests/scripts/sweep_reference.py's seeds one by one (a dict of arrays)."""
-    out = str(tmp_path_factory.mktemp("sweep") / "reference.npz")
-    wall = _run([os.path.join(ROOT, "tests", "scripts", "sweep_reference.py"), tiny[0], out,
-                 os.environ["S2D_TEST_COMPILE_CACHE"]])
-    print(f"seeds one by one (BC + evaluations): {wall:.0f} s")
-    return dict(np.load(out))
+    return dict(np.load(os.path.join(runs, "reference.npz")))
 
 
 def test_tiny_sweep_writes_every_output(tiny):
-    run_dir, _ = tiny
-    for f in ("sweep.json", "sweep.md", "config.json", "plots/sr_bars.png", "clip",
-              "variants/bc.json", "variants/basic.json", "variants/composite.json",
-              "variants/bc/params", "variants/composite/params"):
+    run_dir = tiny
+    for f in ("sweep.json", "sweep.md", "config.json", "plots/sr_bars.png", "clip", "detect",
+              "detect.json", "variants/bc.json", "variants/basic.json",
+              "variants/composite.json", "variants/bc/params", "variants/composite/params"):
         assert os.path.exists(os.path.join(run_dir, f)), f
     res = _json(os.path.join(run_dir, "sweep.json"))
     assert res["kind"] == "reward" and res["seeds"] == list(SEEDS)
     assert [r["name"] for r in res["rows"]] == ["bc", "basic", "composite"]
+    per = res["perception"]  # learned perception, the smoke preset's default
+    assert per["mode"] == "learned" and per["trained_by"] == "sweep" and per["seed"] == 0
+    assert per["detector"].endswith("detect") and 0.0 <= per["ap50"] <= 1.0
     for r in res["rows"]:
         for s in SEEDS:
             got = r["per_seed"][str(s)]["val_unseen"]
-            assert {"ne", "sr", "osr", "spl"} <= set(got) and got["episodes"] == 8
+            assert {"ne", "sr", "osr", "spl"} <= set(got) and got["episodes"] == EPISODES
         assert set(r["std"]["val_unseen"]) >= {"ne", "sr", "osr", "spl"}
     md = open(os.path.join(run_dir, "sweep.md")).read()
     assert "a different, real-image benchmark" in md and "| Full composite |" in md
-    assert "57.42" in md and " ± " in md
+    assert "57.42" in md and " ± " in md and "Perception: learned" in md
+    # the detector was trained once, in the first unit (the BC row), and restored after
+    walls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["wall_s"]
+             for n in ("bc", "basic")]
+    assert "detect" in walls[0] and "detect" not in walls[1]
 
 
 def test_one_compile_per_variant(tiny):
-    """BC: one trace and one XLA compile of the vmapped step for 2 seeds × 4 steps; GRPO:
-    one for 2 reward variants × 2 seeds × 2 iterations."""
-    vdir = os.path.join(tiny[0], "variants")
+    """BC: one trace and one XLA compile of the vmapped step for 2 seeds × 2 steps; GRPO:
+    one for 2 reward variants × 2 seeds × 2 iterations; evaluation: one for both units."""
+    vdir = os.path.join(tiny, "variants")
     bc, basic, comp = (_json(os.path.join(vdir, f"{n}.json")) for n in ("bc", "basic",
                                                                            "composite"))
     assert bc["traces"]["bc_step"] == 1 and bc["compiles"]["jit(bc_step)"] == 1
@@ -115,13 +119,15 @@ def test_one_compile_per_variant(tiny):
     assert basic["members"] == 4
     assert comp["traces"]["grpo_step"] == 1 and comp["compiles"]["jit(grpo_step)"] == 1
     assert "jit(bc_step)" not in comp["compiles"]  # GRPO starts from bc's saved policy
+    # the group's 4 members are evaluated a seed list at a time: bc's evaluation program
+    assert bc["compiles"]["jit(evaluate)"] == 1 and "jit(evaluate)" not in comp["compiles"]
 
 
 def test_zero_weights_remove_exactly_their_terms(tiny):
     """Iteration 0 of both GRPO variants rolls out the same BC policy with the same keys, so
     basic's return (λ_p = λ_s = λ_r = λ_c = 0) must be the composite's goal term alone, and
     the composite's return the sum of its four terms."""
-    vdir = os.path.join(tiny[0], "variants")
+    vdir = os.path.join(tiny, "variants")
     basic = _json(os.path.join(vdir, "basic.json"))["curves"]["grpo"]
     comp = _json(os.path.join(vdir, "composite.json"))["curves"]["grpo"]
     first = lambda c, k: np.asarray(c[k])[:, 0]  # [S] at iteration 0
@@ -136,9 +142,12 @@ def test_zero_weights_remove_exactly_their_terms(tiny):
 
 
 def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
-    """The BC policy of each seed, trained inside the vmapped program, equals the trainer's
-    own step run for that seed alone with the main job's keys, and so does its evaluation."""
-    rec = _json(os.path.join(tiny[0], "variants", "bc.json"))
+    """The BC policy of each seed, trained inside the vmapped program with the shared
+    (unbatched) detector, equals the trainer's own step run for that seed alone with the
+    main job's keys and that detector, and so does its evaluation. The detector is the one
+    the first seed's detect key trains."""
+    assert float(reference["detector_max_diff"]) <= 1e-6
+    rec = _json(os.path.join(tiny, "variants", "bc.json"))
     for n, seed in enumerate(SEEDS):
         np.testing.assert_allclose(rec["curves"]["bc"]["bc/loss"][n], reference[f"bc_loss_{n}"],
                                    rtol=1e-5)
@@ -146,7 +155,7 @@ def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
         assert leaves
         # Adam divides by √v: a float-rounding difference in a near-zero gradient (the two
         # programs reduce in other orders) moves that parameter by up to ~lr, so parameters
-        # agree to the update scale (lr 3e-3 at a tenth during warm-up, 4 steps), the loss
+        # agree to the update scale (lr 3e-3 at a tenth during warm-up, 2 steps), the loss
         # curve and the evaluation exactly.
         for k in leaves:
             np.testing.assert_allclose(reference["swept" + k[3:]], reference[k], rtol=1e-3,
@@ -166,8 +175,11 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
     clean = res["rows"][0]
     assert clean["name"] == "clean" and clean["compiles"]["jit(evaluate_noise)"] == 1
     assert clean["traces"]["evaluate_noise"] == 1
+    # the sweep's detector: the noise degrades the learned detections (the note says so)
+    assert res["perception"]["mode"] == "learned" and res["perception"]["trained_by"] == "sweep"
+    assert "degrades the learned detections" in res["note"]
     # the sweep's own evaluation of the variant (vmapped over seeds, no noise argument)
-    swept = _json(os.path.join(tiny[0], "variants", "composite.json"))["eval"]
+    swept = _json(os.path.join(tiny, "variants", "composite.json"))["eval"]
     assert clean["per_seed"] == swept
     # the trainer's plain evaluation, one seed at a time
     for n, seed in enumerate(SEEDS):
@@ -178,15 +190,16 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
         assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
 
 
-def test_resume_recomputes_nothing(tiny):
-    run_dir = tiny[0]
+def test_resume_recomputes_nothing(runs, tiny):
+    run_dir = tiny
     before = {f: os.path.getmtime(os.path.join(run_dir, "variants", f))
               for f in ("bc.json", "basic.json", "composite.json")}
-    argv = ["reward", "--rows", "basic,composite", "--run-dir", run_dir] + ARGS
+    argv = _json(os.path.join(runs, "args.json"))["reward"]  # the finished sweep's command
     assert cli.main(argv) == 2  # finished variants and no --resume: refused
     with count_compiles() as n:
         assert cli.main(argv + ["--resume"]) == 0
-    assert not {"jit(bc_step)", "jit(grpo_step)", "jit(evaluate)"} & set(n)
+    assert not {"jit(bc_step)", "jit(grpo_step)", "jit(evaluate)", "jit(step)"} & set(n)
+    assert _json(os.path.join(run_dir, "sweep.json"))["perception"]["seed"] == 0
     assert before == {f: os.path.getmtime(os.path.join(run_dir, "variants", f))
                       for f in before}
 
@@ -257,3 +270,53 @@ def test_reuse_copies_the_same_computation_and_resume_refuses_another(tmp_path):
     (tmp_path / "r" / "variants" / "basic.json").write_text(json.dumps({"fingerprint": "0"}))
     with pytest.raises(ValueError, match="another configuration"):
         run.load("basic")
+
+
+@pytest.mark.parametrize("mode", ["learned", "oracle"])
+def test_robust_source_of_a_main_job_run_dir(tmp_path, mode):
+    """A main-job run directory's policy comes with its own detector (ckpt/detect) and its
+    record from results.json; with oracle perception there is none. Shapes only: the
+    parameters are built eagerly, nothing is compiled."""
+    import jax
+
+    from s2d_jax.configs import apply_overrides, preset, to_dict
+    from s2d_jax.rl import checkpoint, detect
+    from s2d_jax.rl.train import make_train
+    from s2d_jax.sweep import robust
+
+    cfg = apply_overrides(preset("smoke"), {"perception": mode, "seed": 3})
+    run_dir = str(tmp_path / "main")
+    os.makedirs(run_dir)
+    cfg_json = json.loads(json.dumps(to_dict(cfg), default=float))
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(cfg_json, f)
+    trainer = make_train(cfg)
+    key = jax.random.PRNGKey(3)
+    shapes = jax.eval_shape(trainer.init_params, key)
+    params = jax.tree.map(lambda x: jnp.full(x.shape, 0.5, x.dtype), shapes)
+    det = (detect.init_params(jax.random.PRNGKey(7), cfg.env, cfg.detect)
+           if mode == "learned" else None)
+    for stage, state in (("detect", det), ("bc", trainer.bc_init(params, key, det))):
+        if state is not None:
+            ck = checkpoint.stage_checkpointer(run_dir, stage, cfg_json)
+            ck.save(1, state)
+            ck.close()
+    with open(os.path.join(run_dir, "results.json"), "w") as f:
+        json.dump({"perception": {"mode": mode, "ap50": 0.25}}, f)
+    src = robust.load_source(run_dir)
+    assert src.seeds == [3] and src.desc.endswith("(bc checkpoint)")
+    np.testing.assert_array_equal(jax.tree.leaves(src.params)[0],
+                                  np.asarray(jax.tree.leaves(params)[0])[None])
+    if mode == "oracle":
+        assert src.perception is None and src.perception_record == {"mode": "oracle"}
+        return
+    for a, b in zip(jax.tree.leaves(src.perception), jax.tree.leaves(det)):
+        np.testing.assert_array_equal(a, b)
+    rec = src.perception_record
+    assert rec["mode"] == "learned" and rec["ap50"] == 0.25
+    assert rec["detector"] == os.path.join(run_dir, "ckpt", "detect")
+    os.makedirs(str(tmp_path / "bare"))
+    with open(os.path.join(str(tmp_path / "bare"), "config.json"), "w") as f:
+        json.dump(cfg_json, f)
+    with pytest.raises(ValueError, match="no ckpt/detect"):
+        robust.load_source(str(tmp_path / "bare"))

@@ -8,7 +8,13 @@ member n runs exactly the computation the trainer runs for it alone (tests/test_
 
 Keys follow the main job (``s2d_jax.experiment.stage_keys``): seed s uses the stage keys of
 ``PRNGKey(s)`` and step i of a stage ``fold_in(stage_key, i)``, so member "seed s" of a
-sweep is the main job's seed s for the same configuration.
+sweep is the main job's seed s for the same configuration (and the same frozen encoders).
+
+The frozen parameters every member shares — the detector of learned perception
+(``TrainState.perception``, None in oracle mode) and the GRPO reward's ψ_I, ψ_T
+(``TrainState.clip_params``) — are *not* stacked: they enter each program once, unbatched
+(``in_axes=None``; :data:`STATE_AXES` for the train state), so the detector's convolutions
+run over the N·B views with one kernel and the state holds one copy, not N.
 
 Shapes: N members, B episodes, T iterations of a stage, L noise settings.
 """
@@ -27,8 +33,13 @@ from s2d_jax.experiment import stage_keys
 from s2d_jax.rl.grpo_step import GRPOKnobs
 from s2d_jax.rl.tracing import TraceCounter
 from s2d_jax.rl.train import Trainer
+from s2d_jax.rl.train_state import TrainState
 
-STAGE_INDEX = {"clip": 0, "init": 1, "bc": 2, "grpo": 3, "eval": 4}
+STAGE_INDEX = {"clip": 0, "init": 1, "bc": 2, "grpo": 3, "eval": 4, "detect": 5}
+# vmap axes of a member-batched TrainState: the member axis 0 everywhere except the frozen
+# encoders every member shares (one unbatched copy; module docstring).
+STATE_AXES = TrainState(params=0, opt_state=0, ref_params=0, clip_params=None,
+                        perception=None, step=0, skipped=0, rng=0)
 
 
 def seed_keys(seeds: Sequence[int], stage: str) -> jnp.ndarray:
@@ -71,13 +82,15 @@ class Programs(NamedTuple):
     """The vmapped, jitted programs of one trainer (one static configuration)."""
 
     trainer: Trainer
+    # ``perception``: the shared frozen detector (unbatched), or None in oracle mode.
     init_params: Callable  # (keys [N]) -> params [N], the trainer's init per member
-    bc_init: Callable  # (params [N], keys [N]) -> TrainState [N]
+    bc_init: Callable  # (params [N], keys [N], perception) -> TrainState [N] (STATE_AXES)
     bc_step: Callable  # jitted (state [N], keys [N]) -> (state [N], metrics {name: [N]})
-    grpo_init: Callable  # (params [N], clip_params, keys [N]) -> TrainState [N]
+    grpo_init: Callable  # (params [N], clip_params, keys [N], perception) -> TrainState [N]
     grpo_step: Callable  # jitted (state [N], keys [N], knobs [N]) -> (state, metrics [N])
-    evaluate: Callable  # jitted (params [N], episodes [B], keys [N]) -> {name: [N, B]}
-    # jitted (params [N], episodes [B], keys [N], noise [L]) -> {name: [L, N, B]}
+    # jitted (params [N], episodes [B], keys [N], perception) -> {name: [N, B]}
+    evaluate: Callable
+    # jitted (params [N], episodes [B], keys [N], noise [L], perception) -> {name: [L, N, B]}
     evaluate_noise: Callable
     traces: TraceCounter  # by program name: 1 after any number of calls of one shape
 
@@ -95,15 +108,20 @@ def make_programs(trainer: Trainer) -> Programs:
         # The trainer's own jitted init, member by member: exactly the main job's θ_0.
         return stack([trainer.init_params(k) for k in keys])
 
-    ev = jax.vmap(trainer.evaluate, in_axes=(0, None, 0))
-    ev_noise = jax.vmap(jax.vmap(trainer.evaluate, in_axes=(0, None, 0, None)),
-                        in_axes=(None, None, None, 0))
+    ev = jax.vmap(lambda p, e, k, det: trainer.evaluate(p, e, k, None, det),
+                  in_axes=(0, None, 0, None))
+    ev_noise = jax.vmap(jax.vmap(trainer.evaluate, in_axes=(0, None, 0, None, None)),
+                        in_axes=(None, None, None, 0, None))
+    ax = STATE_AXES
     return Programs(
         trainer=trainer, init_params=init_params,
-        bc_init=jax.jit(jax.vmap(trainer.bc_init)),
-        bc_step=jit("bc_step", jax.vmap(trainer.bc_step), donate_argnums=0),
-        grpo_init=jax.jit(jax.vmap(trainer.grpo_init, in_axes=(0, None, 0))),
-        grpo_step=jit("grpo_step", jax.vmap(trainer.grpo_step), donate_argnums=0),
+        bc_init=jax.jit(jax.vmap(trainer.bc_init, in_axes=(0, 0, None), out_axes=ax)),
+        bc_step=jit("bc_step", jax.vmap(trainer.bc_step, in_axes=(ax, 0), out_axes=(ax, 0)),
+                    donate_argnums=0),
+        grpo_init=jax.jit(jax.vmap(trainer.grpo_init, in_axes=(0, None, 0, None),
+                                   out_axes=ax)),
+        grpo_step=jit("grpo_step", jax.vmap(trainer.grpo_step, in_axes=(ax, 0, 0),
+                                            out_axes=(ax, 0)), donate_argnums=0),
         evaluate=jit("evaluate", ev),
         evaluate_noise=jit("evaluate_noise", ev_noise),
         traces=traces)

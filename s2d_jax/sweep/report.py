@@ -1,10 +1,12 @@
 """A sweep's outputs: ``sweep.json``, ``sweep.md`` and the plots.
 
-``sweep.json``: ``{"kind", "title", "protocol", "env_preset", "seeds", "splits",
-"metrics", "rows": [{"name", "label", "paper", "per_seed": {seed: {split: {metric: v}}},
+``sweep.json``: ``{"kind", "title", "protocol", "env_preset", "perception", "seeds",
+"splits", "metrics", "rows": [{"name", "label", "paper", "per_seed": {seed: {split: {metric: v}}},
 "mean": {split: {metric: v}}, "std": {...}, ...}], "wall_s", "backend", "device", ...}``.
 Metrics: NE (m), SR, OSR, SPL, SPLc (%), plus nDTW and SDTW (%) under the AerialVLN
 protocol; std is the sample standard deviation over seeds (0 for one seed).
+``perception``: ``{"mode": "learned" | "oracle"}`` and, when learned, where the frozen
+detector came from and its held-out quality (``ap50``, ``ground_recall``, ...) when known.
 
 ``sweep.md`` lays each sweep out as the paper's tables (mean ± std over seeds) for the
 headline split (val_unseen when evaluated), the paper's figures in their own table under a
@@ -58,7 +60,8 @@ def _stats(per_seed: dict, splits, metrics) -> tuple[dict, dict]:
 
 
 def sweep_record(kind: str, title: str, note: str, base: TrainConfig, seeds, rows: list,
-                 wall_s: float, meta: dict | None = None) -> dict:
+                 wall_s: float, meta: dict | None = None,
+                 perception: dict | None = None) -> dict:
     """The ``sweep.json`` object (module docstring)."""
     splits = list(base.eval.splits)
     metrics = metrics_for(base.env.protocol)
@@ -66,7 +69,9 @@ def sweep_record(kind: str, title: str, note: str, base: TrainConfig, seeds, row
         r["mean"], r["std"] = _stats(r["per_seed"], splits, metrics)
     dev = jax.devices()[0]
     return {"kind": kind, "title": title, "note": note, "protocol": base.env.protocol,
-            "env_preset": base.env.preset, "seeds": list(seeds), "splits": splits,
+            "env_preset": base.env.preset,
+            "perception": dict(perception or {"mode": base.perception}),
+            "seeds": list(seeds), "splits": splits,
             "episodes": base.eval.episodes, "metrics": list(metrics), "rows": rows,
             "paper_source": PAPER_SOURCE, "wall_s": round(wall_s, 1),
             "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
@@ -113,6 +118,21 @@ def _compiles(counts: dict) -> str:
     return ", ".join(main + ([f"{rest} small"] if rest else []))
 
 
+def perception_line(per: dict) -> str:
+    """One sentence on what the policy perceived through (``sweep.json``'s perception)."""
+    if per.get("mode") == "oracle":
+        return ("Perception: oracle (the simulator's exact proposals and grounding; no "
+                "detector).")
+    src = per.get("detector", "?")
+    by = ("trained once for this sweep with seed "
+          f"{per.get('seed', '?')}'s detect key ({per.get('steps', '?')} steps)"
+          if per.get("trained_by") == "sweep" else f"from {per.get('trained_by', '?')}")
+    q = (f", val_unseen AP@0.5 {per['ap50']:.2f}, grounding recall "
+         f"{per['ground_recall']:.2f}" if "ap50" in per and "ground_recall" in per else "")
+    return (f"Perception: learned (the frozen detector and grounding head `{src}`, {by}{q}; "
+            "every seed and row perceives through it).")
+
+
 def markdown(result: dict) -> str:
     head = headline_split(result)
     first = "Noise setting" if result["kind"] == "robust" else "Variant"
@@ -121,7 +141,8 @@ def markdown(result: dict) -> str:
              f"preset `{result.get('preset', '?')}`, seeds {result['seeds']}, "
              f"{result['episodes']} episodes a split; mean ± std (sample) over seeds. NE in "
              "metres; SR, OSR, SPL, SPLc in percent (SPL: OpenFly's unclipped formula; SPLc: "
-             "Anderson et al.).", "", f"## Ours: {head}", ""]
+             "Anderson et al.).", "", perception_line(result.get("perception", {})), "",
+             f"## Ours: {head}", ""]
     lines += _table(result, head, first)
     lines += _paper_table(result, first)
     if result.get("note"):

@@ -12,8 +12,17 @@ trained. Then :mod:`s2d_jax.sweep.report` writes ``sweep.json``, ``sweep.md`` an
 Units of work: a variant with its own BC (and GRPO after it, the leave-one-out rows), or a
 group of GRPO variants that start from one BC variant with the same model: their
 variants × seeds members train side by side in one compiled GRPO program (the reward
-weights are traced knobs). The frozen image–text encoder of the GRPO reward is trained once
-per sweep (the first seed's CLIP key) and shared by every GRPO row.
+weights are traced knobs).
+
+Frozen encoders, trained once per sweep and shared by every member of every row (unbatched
+arguments of the vmapped programs, :mod:`s2d_jax.sweep.programs`): the image–text encoder
+of the GRPO reward (the first seed's CLIP key, kept in ``clip/``) and, with learned
+perception (``TrainConfig.perception = "learned"``, every preset's default), the detector
+and grounding head the policy perceives through in BC, GRPO and evaluation (the first
+seed's detect key, ``experiment.stage_keys(seeds[0])[5]``; kept in ``detect/`` with its
+training losses and held-out quality in ``detect.json``). A resumed sweep restores both;
+with oracle perception there is no detector. The first seed's member thus sees exactly the
+encoders the main job trains for that seed (seed 0 with the default seeds).
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ import numpy as np
 from s2d_jax.configs import TrainConfig, apply_overrides, to_dict
 from s2d_jax.envs import language, splits
 from s2d_jax.envs.metrics import summarize
-from s2d_jax.rl import checkpoint, clip
+from s2d_jax.rl import checkpoint, clip, detect, detect_eval
 from s2d_jax.rl.tracing import count_compiles
 from s2d_jax.rl.train import make_train, static_config
 from s2d_jax.sweep import programs as P
@@ -67,6 +76,7 @@ class Runner:
         self.fp = fingerprints(sweep, base, self.seeds)
         self._programs: dict = {}
         self._clip = None
+        self._det = None  # the detector (learned perception) once trained or restored
         vdir = os.path.join(run_dir, "variants")
         if not resume and os.path.isdir(vdir) and os.listdir(vdir):
             raise ValueError(f"run directory {run_dir} already holds finished variants; pass "
@@ -109,6 +119,13 @@ class Runner:
                     if os.path.isdir(src):
                         shutil.copytree(src, os.path.join(self.run_dir, "variants", name),
                                         dirs_exist_ok=True)
+                    # The same fingerprint: the same configuration and seeds, hence the
+                    # same frozen encoders; keep them beside the copy (robust reads detect/).
+                    for enc in ("clip", "detect", "detect.json"):
+                        src_e, dst_e = os.path.join(root, enc), os.path.join(self.run_dir, enc)
+                        if os.path.exists(src_e) and not os.path.exists(dst_e):
+                            (shutil.copytree if os.path.isdir(src_e) else shutil.copy)(
+                                src_e, dst_e)
                     rec = dict(rec, name=name, label=self.sweep.variant(name).label,
                                reused_from=os.path.join(root, "variants", fn[:-5]))
                     self._write(name, rec)
@@ -162,15 +179,60 @@ class Runner:
                 clip.save_clip(path, self._clip)
         return self._clip
 
+    def detector(self):
+        """The sweep's frozen detector and grounding head (module docstring), or None with
+        oracle perception: restored from ``detect/``, else trained and saved there."""
+        if self.base.perception != "learned":
+            return None
+        if self._det is None:
+            cfg, path = self.base, os.path.join(self.run_dir, "detect")
+            like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
+            if os.path.isdir(path):
+                self._det = P.uncommitted(detect.load_detector(path, like))
+            else:
+                if self.progress:
+                    print(f"detect: training the frozen detector ({cfg.detect.steps} steps, "
+                          "shared by every row: learned perception)")
+                key = P.seed_keys(self.seeds[:1], "detect")[0]
+                params, metrics = detect.train_detector(key, cfg.env, cfg.detect)
+                quality = detect_eval.evaluate_detector(
+                    params, key, cfg.env, cfg.detect,
+                    episodes=min(32, cfg.eval.episodes), views=4)
+                metrics.update({k.replace("det/", "detect/").replace("ground/",
+                                                                     "detect/ground_"): v
+                                for k, v in quality.items()})
+                if self.progress:
+                    print(f"detect: loss {metrics['detect/loss']:.3f}; val_unseen AP@0.5 "
+                          f"{metrics['detect/ap50']:.2f}, grounding recall "
+                          f"{metrics['detect/ground_recall']:.2f}")
+                # The record first: detect/ (written atomically) marks a finished detector.
+                with open(os.path.join(self.run_dir, "detect.json.tmp"), "w") as f:
+                    json.dump({"seed": self.seeds[0], "steps": cfg.detect.steps,
+                               "metrics": metrics}, f, indent=1, default=float)
+                os.replace(os.path.join(self.run_dir, "detect.json.tmp"),
+                           os.path.join(self.run_dir, "detect.json"))
+                detect.save_detector(path, params)
+                self._det = P.uncommitted(params)
+        return self._det
+
+    def perception_record(self) -> dict:
+        """What ``sweep.json`` says of perception: the mode and, when learned, where the
+        detector lives, the seed whose detect key trained it and its held-out quality."""
+        return perception_record(self.base, self.run_dir)
+
     def evaluate(self, progs: P.Programs, params, cfg: TrainConfig, reps: int = 1) -> list:
-        """Per member (reps × seeds, member-major) {split: summary} of the greedy policy."""
+        """Per member (reps × seeds, member-major) {split: summary} of the greedy policy.
+
+        Members go through the evaluation in calls of one seed list each (or ``--chunk``
+        members): a GRPO group then reuses the program its BC row compiled."""
         out = [{} for _ in range(reps * len(self.seeds))]
         k_eval = P.tile(P.seed_keys(self.seeds, "eval"), reps)
+        det = self.detector()
         for split in cfg.eval.splits:
             episodes = splits.make_split(split, cfg.eval.episodes, cfg.env)
             keys = P.fold(k_eval, splits.SPLITS.index(split))
-            per = P.map_chunks(lambda p, k, e=episodes: progs.evaluate(p, e, k), len(out),
-                               self.chunk, params, keys)
+            per = P.map_chunks(lambda p, k, e=episodes: progs.evaluate(p, e, k, det), len(out),
+                               self.chunk or len(self.seeds), params, keys)
             per = jax.device_get(per)
             for n in range(len(out)):
                 out[n][split] = summarize(jax.tree.map(lambda x, n=n: x[n], per))
@@ -180,7 +242,8 @@ class Runner:
     def train_bc(self, progs: P.Programs, cfg: TrainConfig, desc: str):
         params0 = progs.init_params(P.seed_keys(self.seeds, "init"))
         k_bc = P.seed_keys(self.seeds, "bc")
-        state, curves = P.run_stage(progs.bc_step, progs.bc_init(params0, k_bc), k_bc,
+        state0 = progs.bc_init(params0, k_bc, self.detector())
+        state, curves = P.run_stage(progs.bc_step, state0, k_bc,
                                     cfg.bc.steps, f"{desc} bc", self.progress, show="bc/loss")
         return state.params, curves
 
@@ -189,10 +252,10 @@ class Runner:
         reps = len(rewards)
         knobs = P.knobs_for(progs.trainer, [r for r in rewards for _ in self.seeds])
         k_grpo = P.tile(P.seed_keys(self.seeds, "grpo"), reps)
-        clip_params = self.clip_params()
+        clip_params, det = self.clip_params(), self.detector()
 
         def train(params, keys, kn):
-            state = progs.grpo_init(params, clip_params, keys)
+            state = progs.grpo_init(params, clip_params, keys, det)
             state, curves = P.run_stage(progs.grpo_step, state, keys, cfg.grpo.iterations,
                                         f"{desc} grpo", self.progress, args=(kn,),
                                         show="train/return")
@@ -209,6 +272,10 @@ class Runner:
         desc = v0.name if len(unit) == 1 else "+".join(v.name for v in unit)
         wall, curves = {}, {}
         with count_compiles() as compiles:
+            if self._det is None and self.base.perception == "learned":
+                t0 = time.perf_counter()
+                self.detector()
+                wall["detect"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             if v0.bc:
                 bc_params, curves["bc"] = self.train_bc(progs, cfg, desc)
@@ -287,6 +354,24 @@ class Runner:
         return records
 
 
+def perception_record(cfg: TrainConfig, run_dir: str) -> dict:
+    """``{"mode"}`` and, with learned perception, the sweep's detector (``detector``: its
+    directory, ``trained_by``, the detect key's seed, ``steps``) and its held-out quality
+    from ``detect.json`` (``ap50``, ``ground_recall``, ...: ``detect/`` metrics)."""
+    out = {"mode": cfg.perception}
+    if cfg.perception != "learned":
+        return out
+    out.update(detector=os.path.join(run_dir, "detect"), trained_by="sweep")
+    path = os.path.join(run_dir, "detect.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            rec = json.load(f)
+        out.update(seed=rec.get("seed"), steps=rec.get("steps"))
+        out.update({k.split("/", 1)[1]: v for k, v in rec.get("metrics", {}).items()
+                    if k.startswith("detect/") and not k.endswith("_s")})
+    return out
+
+
 def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
               resume: bool = False, reuse=(), progress: bool = True, chunk: int = 0,
               meta: dict | None = None) -> dict:
@@ -299,9 +384,10 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
     records = runner.run()
     rows = [report.row(v.name, v.label, dict(v.paper), records[v.name]) for v in sweep.variants]
     result = report.sweep_record(sweep.kind, sweep.title, sweep.note, base, runner.seeds, rows,
-                                 wall_s=time.perf_counter() - t0, meta=meta)
+                                 wall_s=time.perf_counter() - t0, meta=meta,
+                                 perception=runner.perception_record())
     report.write_outputs(run_dir, result)
     return result
 
 
-__all__ = ["run_sweep", "Runner", "fingerprints", "variant_config"]
+__all__ = ["run_sweep", "Runner", "fingerprints", "variant_config", "perception_record"]

@@ -1,5 +1,6 @@
 """Seeds one by one, for tests/test_sweep.py: the trainer's own (unvmapped) BC step and
-evaluation for each seed of a finished smoke sweep, with the main job's keys.
+evaluation for each seed of a finished smoke sweep, with the main job's keys and the
+sweep's frozen detector (learned perception).
 
     python tests/scripts/sweep_reference.py SWEEP_RUN_DIR OUT.npz CACHE_DIR
 
@@ -7,7 +8,10 @@ Writes, per seed n: ``bc_loss_<n>`` [steps]; the leaves of that seed's BC parame
 trained alone (``one_<n>_<i>``) and as the sweep stored them (``swept_<n>_<i>``); the
 val_unseen summaries of the alone-trained BC policy (``eval_bc_<n>``) and of the sweep's
 ``composite`` policy (``eval_composite_<n>``) by the plain, unvmapped evaluation, as JSON.
-It runs with the flags of the sweep's own subprocess, so both see the same compiler.
+And ``detector_max_diff``: the largest difference between the sweep's ``detect/`` and a
+detector trained again here from the first seed's detect key (the main job's key).
+tests/scripts/sweep_runs.py calls :func:`main` in the process that ran the sweep, so both
+see the same compiler flags.
 """
 
 import json
@@ -25,7 +29,7 @@ def main(run_dir: str, out: str, cache: str) -> None:
     from s2d_jax.envs import splits
     from s2d_jax.envs.metrics import summarize
     from s2d_jax.experiment import stage_keys
-    from s2d_jax.rl import checkpoint
+    from s2d_jax.rl import checkpoint, detect
     from s2d_jax.rl.train import make_train
     from s2d_jax.sweep import programs as P
 
@@ -33,6 +37,13 @@ def main(run_dir: str, out: str, cache: str) -> None:
         cfg = from_dict(json.load(f))
     with open(os.path.join(run_dir, "variants", "bc.json")) as f:
         seeds = json.load(f)["seeds"]
+    assert cfg.perception == "learned", cfg.perception
+    det_like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
+    det = P.uncommitted(detect.load_detector(os.path.join(run_dir, "detect"), det_like))
+    again, _ = detect.train_detector(stage_keys(seeds[0])[5], cfg.env, cfg.detect)
+    res = {"detector_max_diff": np.asarray(max(
+        float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+        for a, b in zip(jax.tree.leaves(det), jax.tree.leaves(again))))}
     trainer = make_train(cfg)
     like = trainer.init_params(stage_keys(seeds[0])[1])
     want = {"params": P.stack([like] * len(seeds)), "meta": {"members": np.int32(len(seeds))}}
@@ -40,10 +51,9 @@ def main(run_dir: str, out: str, cache: str) -> None:
         os.path.join(run_dir, "variants", name, "params"), want, name)["params"])
     swept_bc, swept_comp = load("bc"), load("composite")
     episodes = splits.make_split("val_unseen", cfg.eval.episodes, cfg.env)
-    res = {}
     for n, seed in enumerate(seeds):
-        _, k_init, k_bc, _, k_eval = stage_keys(seed)
-        state = trainer.bc_init(trainer.init_params(k_init), k_bc)
+        _, k_init, k_bc, _, k_eval, _ = stage_keys(seed)
+        state = trainer.bc_init(trainer.init_params(k_init), k_bc, det)
         losses = []
         for i in range(cfg.bc.steps):
             state, m = trainer.bc_step(state, jax.random.fold_in(k_bc, i))
@@ -54,7 +64,7 @@ def main(run_dir: str, out: str, cache: str) -> None:
             res[f"one_{n}_{i}"], res[f"swept_{n}_{i}"] = np.asarray(a), np.asarray(b)
         key = jax.random.fold_in(k_eval, splits.SPLITS.index("val_unseen"))
         for name, params in (("bc", state.params), ("composite", P.take(swept_comp, n))):
-            per = jax.device_get(trainer.evaluate(params, episodes, key))
+            per = jax.device_get(trainer.evaluate(params, episodes, key, None, det))
             res[f"eval_{name}_{n}"] = np.asarray(json.dumps(summarize(per)))
     np.savez(out, **res)
 
