@@ -3,7 +3,7 @@
     python -m experiments.grpo_openfly [--preset quick|full] [--run-dir DIR] [--seed N]
         [--set key=value ...] [--resume] [--stages clip,detect,bc,grpo,eval]
 
-With no options it runs the ``quick`` preset (about 11 minutes on a 2-core CPU, by its speed).
+With no options it runs the ``quick`` preset (sized for 10 minutes on a 2-core CPU).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (about 11 minutes on a 2-core Xeon; by its speed)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes; not yet timed at these sizes)",
              "full": "one GPU (5 min 24 s measured on an H200; 8 min 42 s on an H100 "
                      "before background compilation)",
              "smoke": "the tests",
