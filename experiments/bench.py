@@ -233,7 +233,6 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
     axis split, parameters replicated)."""
     from jax.sharding import Mesh
 
-    from s2d_jax.envs import language
     from s2d_jax.rl import clip, detect, rollout
     from s2d_jax.rl.train import make_train
 
@@ -247,9 +246,7 @@ def bench_training(cfg, which, repeats, devices: int | None = None, profile: str
     t = cfg.grpo.horizon or cfg.env.max_steps
     key = jax.random.PRNGKey(5)
     params = trainer.init_params(key)
-    cam = cfg.env.camera
-    clip_params = clip.init_clip(key, cfg.clip, language.default_vocabulary().size,
-                                 (cam.height, cam.width), cfg.env.task.max_tokens)
+    clip_params = clip.init_for(key, cfg.env, cfg.clip)
     # Learned perception runs the detector inside the rollout; its weights do not change the
     # work (fixed K, fixed shapes), so a fresh initialisation times it.
     det = (detect.init_params(key, cfg.env, cfg.detect) if cfg.perception == "learned"

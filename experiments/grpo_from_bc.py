@@ -83,7 +83,6 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
     import jax
     import numpy as np
 
-    from s2d_jax.envs import language
     from s2d_jax.envs import splits as env_splits
     from s2d_jax.envs.metrics import summarize
     from s2d_jax.experiment import stage_keys
@@ -100,9 +99,7 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
         det, _ = stage_checkpointer(run_dir, "detect", saved_json).restore(det_like)
     bc_state, _ = stage_checkpointer(run_dir, "bc", saved_json).restore(
         trainer.bc_init(params0, k_bc, det))
-    cam = cfg.env.camera
-    like = clip.init_clip(jax.random.PRNGKey(0), cfg.clip, language.default_vocabulary().size,
-                          (cam.height, cam.width), cfg.env.task.max_tokens)
+    like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
     clip_params, _ = stage_checkpointer(run_dir, "clip", saved_json).restore(like)
     state = trainer.grpo_init(bc_state.params, clip_params, k_grpo, det)
     knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c and β (traced)

@@ -41,10 +41,7 @@ def recorded_bytes(trainer) -> dict:
 
 def analyse(trainer, which: str) -> dict:
     """Compile one step from abstract arguments; its memory analysis in bytes."""
-    from s2d_jax.rl import clip
-    from s2d_jax.envs import language
-
-    from s2d_jax.rl import detect
+    from s2d_jax.rl import clip, detect
 
     cfg, key = trainer.config, jax.random.PRNGKey(0)
     params = jax.eval_shape(trainer.init_params, key)
@@ -55,10 +52,7 @@ def analyse(trainer, which: str) -> dict:
         state = jax.eval_shape(trainer.bc_init, params, key, det)
         fn, args = trainer.bc_step, (state, key)
     else:
-        cam = cfg.env.camera
-        clip_params = jax.eval_shape(lambda k: clip.init_clip(
-            k, cfg.clip, language.default_vocabulary().size, (cam.height, cam.width),
-            cfg.env.task.max_tokens), key)
+        clip_params = jax.eval_shape(lambda k: clip.init_for(k, cfg.env, cfg.clip), key)
         state = jax.eval_shape(trainer.grpo_init, params, clip_params, key, det)
         fn, args = trainer.grpo_step, (state, key, trainer.grpo_knobs)
     t0 = time.time()

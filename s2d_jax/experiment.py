@@ -165,10 +165,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     env_cfg = config.env
     ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:4]}
     val_small = splits.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
-    cam = env_cfg.camera
-    clip_like = clip.init_clip(jax.random.PRNGKey(0), config.clip,
-                               language.default_vocabulary().size, (cam.height, cam.width),
-                               env_cfg.task.max_tokens)
+    clip_like = clip.init_for(jax.random.PRNGKey(0), env_cfg, config.clip)
     params0 = trainer.init_params(k_init)
     # The detector's shapes (learned perception), or None with oracle perception.
     det_like = (detect.init_params(jax.random.PRNGKey(0), env_cfg, config.detect)
@@ -339,17 +336,11 @@ def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_li
         bar.update(step - bar.n)
         bar.set_postfix(loss=f"{m['detect/loss']:.3f}")
 
-    params, dm = detect.train_detector(key, config.env, d_cfg, show)
+    params, dm = detect_eval.train_and_assess(key, config.env, d_cfg, config.eval.episodes,
+                                              show)
     bar.close()
-    quality = detect_eval.evaluate_detector(params, key, config.env, d_cfg,
-                                       episodes=min(32, config.eval.episodes), views=4)
-    dm.update({k.replace("det/", "detect/").replace("ground/", "detect/ground_"): v
-               for k, v in quality.items()})
     if progress:
-        print(f"detect: loss {dm['detect/loss']:.3f}; val_unseen AP@0.5 "
-              f"{dm['detect/ap50']:.2f}, recall {dm['detect/recall']:.2f}, precision "
-              f"{dm['detect/precision']:.2f}, category {dm['detect/cat_acc']:.2f}, grounding "
-              f"recall {dm['detect/ground_recall']:.2f}")
+        print(detect_eval.summary_line(dm))
     logger.log("detect", d_cfg.steps, dm)
     ckpt.save(d_cfg.steps, params)
     return params

@@ -51,8 +51,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from s2d_jax.configs import DetectConfig, PerceptionConfig
 from s2d_jax import interface
+from s2d_jax.configs import DetectConfig, PerceptionConfig
 from s2d_jax.interface import Grounding, Proposals
 from s2d_jax.models.encoders import FewQueryAttention
 

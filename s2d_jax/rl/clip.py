@@ -88,6 +88,14 @@ def _modules(params: ClipParams, dtype: str = "float32") -> tuple[ImageEncoder, 
             text_encoder(params.vocab_size, params.embed_dim, params.text_width))
 
 
+def init_for(key, env_cfg: EnvConfig, cfg: ClipConfig) -> ClipParams:
+    """Fresh parameters for the env's views, vocabulary and instruction length (also the
+    restore target of a checkpoint: the one place the encoder's shapes come from)."""
+    cam = env_cfg.camera
+    return init_clip(key, cfg, language.default_vocabulary().size, (cam.height, cam.width),
+                     env_cfg.task.max_tokens)
+
+
 def init_clip(key, cfg: ClipConfig, vocab_size: int, image_hw: tuple[int, int],
               num_tokens: int) -> ClipParams:
     """Fresh parameters for images [H, W, 3] and token sequences [N] over ``vocab_size`` ids."""
@@ -237,11 +245,8 @@ def train_clip(key, env_cfg: EnvConfig, clip_cfg: ClipConfig):
     Returns (params, metrics) with "clip/loss" (mean of the last 10 steps),
     "clip/loss_first", "clip/acc_i2t" (in-batch, last 10 steps) and "clip/train_s".
     """
-    vocab = language.default_vocabulary()
     k_init, k_data = jax.random.split(key)
-    cam = env_cfg.camera
-    params = init_clip(k_init, clip_cfg, vocab.size, (cam.height, cam.width),
-                       env_cfg.task.max_tokens)
+    params = init_for(k_init, env_cfg, clip_cfg)
     warmup = max(1, clip_cfg.steps // 10)
     opt = optax.adam(optax.warmup_cosine_decay_schedule(
         0.0, clip_cfg.lr, warmup, max(clip_cfg.steps, warmup + 1), clip_cfg.lr / 10.0))

@@ -23,7 +23,6 @@ Evaluation on held-out scenes: :mod:`s2d_jax.rl.detect_eval`.
 from __future__ import annotations
 
 import dataclasses
-
 import functools
 import time
 

@@ -22,6 +22,7 @@ from s2d_jax.configs import DetectConfig, EnvConfig, NoiseParams
 from s2d_jax.envs import camera, perception, splits
 from s2d_jax.envs.types import Episode
 from s2d_jax.models import detector as det_lib
+from s2d_jax.rl import detect
 from s2d_jax.rl.detect import expert_poses
 
 IOU_MATCH = 0.5
@@ -181,3 +182,31 @@ def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
             "ground/pred": s["g_pred"]}
 
 
+# Views of the held-out quality a training run reports with its detector (val_unseen).
+REPORT_EPISODES, REPORT_VIEWS = 32, 4
+
+
+def train_and_assess(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, eval_episodes: int,
+                     progress_cb=None) -> tuple[det_lib.DetectorParams, dict]:
+    """Train the detector from ``key`` (:func:`s2d_jax.rl.detect.train_detector`) and
+    measure it on val_unseen views (:func:`evaluate_detector`, the first
+    min(REPORT_EPISODES, ``eval_episodes``) episodes): (params, metrics), the training
+    losses and the quality under the ``detect/`` names a run logs (``det/ap50`` ->
+    ``detect/ap50``, ``ground/recall`` -> ``detect/ground_recall``). The one recipe of the
+    main job's ``detect`` stage and of a sweep's shared detector."""
+    params, metrics = detect.train_detector(key, env_cfg, detect_cfg, progress_cb)
+    quality = evaluate_detector(params, key, env_cfg, detect_cfg,
+                                episodes=min(REPORT_EPISODES, eval_episodes),
+                                views=REPORT_VIEWS)
+    metrics.update({k.replace("det/", "detect/").replace("ground/", "detect/ground_"): v
+                    for k, v in quality.items()})
+    return params, metrics
+
+
+def summary_line(metrics: dict) -> str:
+    """One line of a :func:`train_and_assess` result for the console."""
+    m = metrics
+    return (f"detect: loss {m['detect/loss']:.3f}; val_unseen AP@0.5 {m['detect/ap50']:.2f}, "
+            f"recall {m['detect/recall']:.2f}, precision {m['detect/precision']:.2f}, "
+            f"category {m['detect/cat_acc']:.2f}, grounding recall "
+            f"{m['detect/ground_recall']:.2f}")

@@ -36,10 +36,10 @@ from s2d_jax.envs import spec_from_config
 from s2d_jax.envs.nav_env import NavEnv
 from s2d_jax.models.policy import make_policy
 from s2d_jax.rl import batch_env
-from s2d_jax.rl.perception import make_env_for
 from s2d_jax.rl.bc_step import bc_optimizer, make_bc_step
 from s2d_jax.rl.evaluation import make_evaluation
 from s2d_jax.rl.grpo_step import GRPOKnobs, grpo_knobs, make_grpo_step
+from s2d_jax.rl.perception import make_env_for
 from s2d_jax.rl.tracing import TraceCounter
 from s2d_jax.rl.train_state import new_train_state
 
@@ -75,8 +75,8 @@ def static_config(config: TrainConfig) -> TrainConfig:
     dtype, the perception mode and the detector's sizes and thresholds (learned perception
     runs inside the steps). Reset: the seed, the logging, evaluation and checkpoint
     cadences, the evaluation section, the encoder's and the detector's training, and what
-    the GRPO step takes as traced ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``). Two configs with
-    equal static parts can share one trainer.
+    the GRPO step takes as traced ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``,
+    ``grpo.beta``). Two configs with equal static parts can share one trainer.
     """
     g0 = GRPOConfig()
     d = TrainConfig()

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from s2d_jax.configs import TrainConfig, apply_overrides, from_dict, to_dict
-from s2d_jax.envs import language, splits
+from s2d_jax.envs import splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.rl import checkpoint, clip, detect
 from s2d_jax.rl.tracing import count_compiles
@@ -152,10 +152,7 @@ def load_source(source: str, variant: str = "full") -> Source:
             ckpt.close()
             continue
         if stage == "grpo":
-            cam = base.env.camera
-            clip_like = clip.init_clip(jax.random.PRNGKey(0), base.clip,
-                                       language.default_vocabulary().size,
-                                       (cam.height, cam.width), base.env.task.max_tokens)
+            clip_like = clip.init_for(jax.random.PRNGKey(0), base.env, base.clip)
             like = trainer.grpo_init(params0, clip_like, key, det)
         else:
             like = trainer.bc_init(params0, key, det)

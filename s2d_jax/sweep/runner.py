@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from s2d_jax.configs import TrainConfig, apply_overrides, to_dict
-from s2d_jax.envs import language, splits
+from s2d_jax.envs import splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.rl import checkpoint, clip, detect, detect_eval
 from s2d_jax.rl.tracing import count_compiles
@@ -164,10 +164,7 @@ class Runner:
         """The sweep's frozen ψ_I, ψ_T (trained once, kept in ``clip/``)."""
         if self._clip is None:
             cfg, path = self.base, os.path.join(self.run_dir, "clip")
-            cam = cfg.env.camera
-            like = clip.init_clip(jax.random.PRNGKey(0), cfg.clip,
-                                  language.default_vocabulary().size, (cam.height, cam.width),
-                                  cfg.env.task.max_tokens)
+            like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
             if os.path.isdir(path):
                 self._clip = P.uncommitted(clip.load_clip(path, like))
             else:
@@ -194,17 +191,10 @@ class Runner:
                     print(f"detect: training the frozen detector ({cfg.detect.steps} steps, "
                           "shared by every row: learned perception)")
                 key = P.seed_keys(self.seeds[:1], "detect")[0]
-                params, metrics = detect.train_detector(key, cfg.env, cfg.detect)
-                quality = detect_eval.evaluate_detector(
-                    params, key, cfg.env, cfg.detect,
-                    episodes=min(32, cfg.eval.episodes), views=4)
-                metrics.update({k.replace("det/", "detect/").replace("ground/",
-                                                                     "detect/ground_"): v
-                                for k, v in quality.items()})
+                params, metrics = detect_eval.train_and_assess(key, cfg.env, cfg.detect,
+                                                               cfg.eval.episodes)
                 if self.progress:
-                    print(f"detect: loss {metrics['detect/loss']:.3f}; val_unseen AP@0.5 "
-                          f"{metrics['detect/ap50']:.2f}, grounding recall "
-                          f"{metrics['detect/ground_recall']:.2f}")
+                    print(detect_eval.summary_line(metrics))
                 # The record first: detect/ (written atomically) marks a finished detector.
                 with open(os.path.join(self.run_dir, "detect.json.tmp"), "w") as f:
                     json.dump({"seed": self.seeds[0], "steps": cfg.detect.steps,
