@@ -19,9 +19,9 @@ unique in the scene are used, so colour or category alone never suffices when a
 distractor exists. The harder tasks of :mod:`s2d_jax.envs.task_rules` (TaskConfig
 switches, off by default) add duplicate pairs under an order rule, a pass before a turn,
 and starts from which the first landmark is out of view. Relations (turn direction, side
-of a passed landmark) come from the route geometry. Under jit, C candidate routes are drawn and the first
-valid one (found, fits R reference rows and N tokens, start farther than
-min_start_goal from the goal, expert cost within the step limit) is kept.
+of a passed landmark) come from the route geometry. Under jit, C candidate routes are
+drawn and the first valid one (found, fits R reference rows and N tokens, start farther
+than min_start_goal from the goal, expert cost within the step limit) is kept.
 
 Which scene an episode is drawn on is the split's business (:mod:`s2d_jax.envs.splits`);
 the sampler here takes the scene as an argument.

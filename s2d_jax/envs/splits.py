@@ -97,8 +97,7 @@ def make_split(split: str, num_episodes: int, env_cfg: EnvConfig, with_valid: bo
         raise ValueError(f"split {split!r}: episode(s) {bad[:8].tolist()} (scene seeds "
                          f"{np.asarray(seeds)[bad[:8]].tolist()}) have no valid route after "
                          f"{routes.MAX_ROUNDS} x {routes.num_candidates(env_cfg)} candidates; "
-                         "the task "
-                         "config (TaskConfig, max_steps) leaves these scenes no route")
+                         "the task config (TaskConfig, max_steps) leaves these scenes no route")
     return (eps, ok) if with_valid else eps
 
 

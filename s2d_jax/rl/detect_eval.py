@@ -23,7 +23,6 @@ from s2d_jax.envs import camera, perception, splits
 from s2d_jax.envs.types import Episode
 from s2d_jax.models import detector as det_lib
 from s2d_jax.rl import detect
-from s2d_jax.rl.detect import expert_poses
 
 IOU_MATCH = 0.5
 
@@ -95,7 +94,7 @@ def average_precision(scores, tp, num_gt: int) -> float:
 def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg: DetectConfig):
     """Summed counts over views, one route view per (episode, key) pair, and the per-view
     rows AP needs (scores and matches of the K best peaks at a near-zero threshold)."""
-    poses, n = expert_poses(episodes, env_cfg)
+    poses, n = detect.expert_poses(episodes, env_cfg)
     pcfg = env_cfg.perception
     ap_cfg = dataclasses.replace(detect_cfg, score_threshold=1e-3)
 
