@@ -15,9 +15,9 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned, not yet timed at these sizes; "
-                       "33.5 minutes measured with a 2,000-step detector on a 2-core Xeon "
-                       "3.2x slower than the development machine, docs/RESULTS.md)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; 26-30 minutes measured, seeds "
+                       "0-2, on a 2-core Xeon 3.2x slower than the development machine, "
+                       "val_unseen SR 7.8-12.5 %, docs/RESULTS.md)",
              "full": "one GPU (5 min 24 s measured on an H200; 8 min 42 s on an H100 "
                      "before background compilation)",
              "smoke": "the tests",
