@@ -583,9 +583,11 @@ AERIALVLN_HORIZON = 200
 
 _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
-    # BC through stored carries: on 2 cores a batch of 16 expert episodes cost about 1.2x a
-    # batch of 8 (a step's fixed cost dominates), against about 2x with the recurrent replay,
-    # so BC sees 11,200 expert episodes instead of 5,600 in about the same time.
+    # BC through stored carries (no sequential depth in the update). When BC still used the
+    # oracle's labels, a batch of 16 expert episodes cost about 1.2x a batch of 8 on the
+    # development machine; with the detector in every env step it costs about 1.9x on the
+    # slow Xeon (batch 8 / 16 / 32: 1.0 / 2.0 / 4.8 s a step), so a step costs about the
+    # same per episode at 8 and 16 and more at 32 (docs/RESULTS.md, "Where BC's time goes").
     # With the detect stage (learned perception, about 1 min here) BC runs 500 steps
     # (8,000 expert episodes) and GRPO 16 iterations, to stay within 10 minutes.
     "quick": TrainConfig(
