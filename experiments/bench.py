@@ -23,9 +23,11 @@ best of ``--repeats`` timed runs after a warm-up):
 with learned perception the detector and grounding head alone), the
 FLOPs and bytes that XLA's cost analysis of the compiled program reports, per agent step,
 and the fraction of the card's memory bandwidth and bf16 rate the measured time reaches
-(``roofline`` in the JSON). XLA's cost analysis counts a loop body once, so each phase is
-analysed as one un-looped step: the env, policy and reward phases as one vmapped call;
-the update as its minibatch body (counted once by XLA) times epochs × minibatches.
+(``roofline`` in the JSON; ``roofline_peaks`` names the peaks used: the H100's or the
+H200's by the device kind, the H100's on any other device). XLA's cost analysis counts a
+loop body once, so each phase is analysed as one un-looped step: the env, policy and
+reward phases as one vmapped call; the update as its minibatch body (counted once by XLA)
+times epochs × minibatches.
 
 Absolute numbers mean something only on a GPU; on CPU quote ratios.
 """
@@ -49,9 +51,20 @@ from s2d_jax.models.encoders import DTYPES
 
 ALL = ("render", "env", "mjx", "policy", "rollout", "grpo", "unfused")
 
-# H100 SXM peaks (NVIDIA datasheet): HBM3 bandwidth and dense bf16 tensor-core rate.
-PEAK_BYTES_PER_S = 3.35e12
-PEAK_BF16_FLOPS = 989e12
+# Card peaks (NVIDIA datasheets, SXM): HBM bandwidth and dense bf16 tensor-core rate. The
+# roofline fractions are of the card the bench runs on; any other device (a CPU, another
+# card) is measured against the H100's, the issue targets' card, and says so.
+CARD_PEAKS = {"H100": (3.35e12, 989e12), "H200": (4.8e12, 989e12)}
+
+
+def card_peaks(device_kind: str) -> dict:
+    """``{"card", "bytes_per_s", "bf16_flops", "assumed"}`` for a ``device_kind`` such as
+    "NVIDIA H200"; ``assumed`` True where the kind is none of CARD_PEAKS (H100 figures)."""
+    for card, (bw, fl) in CARD_PEAKS.items():
+        if card in device_kind:
+            return {"card": card, "bytes_per_s": bw, "bf16_flops": fl, "assumed": False}
+    bw, fl = CARD_PEAKS["H100"]
+    return {"card": "H100", "bytes_per_s": bw, "bf16_flops": fl, "assumed": True}
 
 
 def cost(fn, *args) -> dict:
@@ -62,14 +75,17 @@ def cost(fn, *args) -> dict:
     return {"flops": float(c.get("flops", 0.0)), "bytes": float(c.get("bytes accessed", 0.0))}
 
 
-def roofline_row(c: dict, per: int, steps_per_s: float | None) -> dict:
+def roofline_row(c: dict, per: int, steps_per_s: float | None, peak: dict | None = None
+                 ) -> dict:
     """Per-agent-step FLOPs/bytes of a program over ``per`` agent steps, and, given the
-    measured rate, the fraction of the peak bandwidth and bf16 rate it reaches."""
+    measured rate, the fraction of the peak bandwidth and bf16 rate it reaches (``peak``:
+    :func:`card_peaks`; default: of the device the bench runs on)."""
+    peak = peak or card_peaks(jax.devices()[0].device_kind)
     row = {"flops_per_step": c["flops"] / per, "bytes_per_step": c["bytes"] / per}
     if steps_per_s:
         row["steps_per_s"] = steps_per_s
-        row["frac_bandwidth"] = row["bytes_per_step"] * steps_per_s / PEAK_BYTES_PER_S
-        row["frac_bf16"] = row["flops_per_step"] * steps_per_s / PEAK_BF16_FLOPS
+        row["frac_bandwidth"] = row["bytes_per_step"] * steps_per_s / peak["bytes_per_s"]
+        row["frac_bf16"] = row["flops_per_step"] * steps_per_s / peak["bf16_flops"]
     return row
 
 
@@ -360,7 +376,8 @@ def main(argv=None):
                         "the device time per named scope (experiments/profile.py)")
     p.add_argument("--roofline", action="store_true",
                    help="add XLA's FLOPs/bytes per agent step of each phase and the fraction "
-                        "of the H100's bandwidth and bf16 rate reached")
+                        "of the card's peak bandwidth and bf16 rate reached (H100 or H200 by "
+                        "the device kind; H100 elsewhere)")
     p.add_argument("--devices", type=int, default=None,
                    help="shard the GRPO step over this many devices (data parallel)")
     args = p.parse_args(argv)
@@ -394,6 +411,7 @@ def main(argv=None):
     roof = {} if args.roofline else None
     if roof is not None:
         res["roofline"] = roof
+        res["roofline_peaks"] = card_peaks(res["device"])  # what the fractions divide by
     runners = {
         "render": lambda: {"render_frames_per_s": bench_render(cfg, b, s, r)},
         "env": lambda: {"env_steps_per_s": bench_env(cfg, b, s, r, roof=roof)},
