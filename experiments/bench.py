@@ -60,11 +60,10 @@ CARD_PEAKS = {"H100": (3.35e12, 989e12), "H200": (4.8e12, 989e12)}
 def card_peaks(device_kind: str) -> dict:
     """``{"card", "bytes_per_s", "bf16_flops", "assumed"}`` for a ``device_kind`` such as
     "NVIDIA H200"; ``assumed`` True where the kind is none of CARD_PEAKS (H100 figures)."""
-    for card, (bw, fl) in CARD_PEAKS.items():
-        if card in device_kind:
-            return {"card": card, "bytes_per_s": bw, "bf16_flops": fl, "assumed": False}
-    bw, fl = CARD_PEAKS["H100"]
-    return {"card": "H100", "bytes_per_s": bw, "bf16_flops": fl, "assumed": True}
+    card = next((c for c in CARD_PEAKS if c in device_kind), None)
+    bw, fl = CARD_PEAKS[card or "H100"]
+    return {"card": card or "H100", "bytes_per_s": bw, "bf16_flops": fl,
+            "assumed": card is None}
 
 
 def cost(fn, *args) -> dict:

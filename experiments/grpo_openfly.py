@@ -18,8 +18,9 @@ import time
 SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; 26-30 minutes measured, seeds "
                        "0-2, on a 2-core Xeon 3.2x slower than the development machine, "
                        "val_unseen SR 7.8-12.5 %, docs/RESULTS.md)",
-             "full": "one GPU (5 min 24 s measured on an H200; 8 min 42 s on an H100 "
-                     "before background compilation)",
+             "full": "one GPU (not yet timed with learned perception; with earlier code "
+                     "and the oracle's labels 5 min 24 s on an H200, 8 min 42 s on an "
+                     "H100 before background compilation)",
              "smoke": "the tests",
              "aerialvln": "one GPU (aerialvln-synth, long horizons; experiments.grpo_aerialvln)",
              "aerialvln_smoke": "a 2-core CPU smoke of the aerialvln pipeline (under 3 "

@@ -599,8 +599,9 @@ _PRESETS: dict[str, TrainConfig] = {
         eval=EvalConfig(episodes=64),
         log_every=25, eval_every=125, checkpoint_every=125,
     ),
-    # One GPU (H200: 5 min 24 s with background compilation; H100: 8 min 42 s before it;
-    # see docs/PERFORMANCE.md): 64x64 views, d_h 128,
+    # One GPU (earlier code with the oracle's labels: H200 5 min 24 s with background
+    # compilation, H100 8 min 42 s before it; not yet timed with learned perception; see
+    # docs/PERFORMANCE.md): 64x64 views, d_h 128,
     # H 16. On an H100 a BC step of 64 episodes took 0.103 s, bound by the 40 sequential
     # time steps rather than by the batch, so BC runs half the steps at twice the batch;
     # GRPO takes 2 minibatches for the same reason.
