@@ -217,6 +217,7 @@ def _reward_cost(cfg, clip_params, b: int) -> dict:
     import functools
 
     from s2d_jax.rl import clip, rewards
+    from s2d_jax.rl.grpo_step import step_reward
 
     cam = cfg.env.camera
     rgb = jnp.full((b, cam.height, cam.width, 3), 0.5, jnp.float32)
@@ -226,10 +227,7 @@ def _reward_cost(cfg, clip_params, b: int) -> dict:
     pos = jnp.zeros((b, 3))
     rstate = jax.vmap(rewards.init_reward_state, in_axes=(None, None, 0, 0, 0))(
         cfg.reward_window, emb0.shape[-1], pos, emb0, emb0)
-    step = jax.vmap(functools.partial(rewards.composite_reward, window=cfg.reward_window,
-                                      eps_g=cfg.env.success_radius,
-                                      semantic=cfg.semantic_reward),
-                    in_axes=(0,) * 9 + (None,))
+    step = jax.vmap(step_reward(cfg), in_axes=(0,) * 9 + (None,))
     t = jnp.full((b,), 2, jnp.int32)
     d = jnp.full((b,), 50.0)
 

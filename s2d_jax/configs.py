@@ -43,6 +43,7 @@ SPLITS = ("train", "val_seen", "val_unseen", "test")  # the split table: envs/sp
 COMPUTE_DTYPES = ("float32", "bfloat16")  # models.encoders.DTYPES maps them to jnp dtypes
 GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored_logits
 SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward
+PATH_REWARDS = ("step", "episode")  # see TrainConfig.path_reward
 HISTORY_AGGS = ("mean", "none")  # see ModelConfig.history_agg
 PERCEPTION_MODES = ("learned", "oracle")  # see TrainConfig.perception
 GRAVITY = 9.81  # m/s²
@@ -514,6 +515,11 @@ class TrainConfig:
     # λ_s (cos_{t+1} − cos_t), so its episode sum telescopes to λ_s (cos_T − cos_1) and
     # hovering earns nothing; "absolute" pays λ_s cos_{t+1} every step, as the equation reads.
     semantic_reward: str = "delta"
+    # How r_path is paid (paper Eq. r_path; see rl/rewards.py): "step" pays both penalties
+    # at every step as the equation reads, so their episode sum grows with the horizon T;
+    # "episode" pays them divided by the GRPO horizon T, so the sum stays within
+    # −(λ_c + λ_r / (e^μ − 1)) whatever the route's length (the aerialvln presets).
+    path_reward: str = "step"
     # Where the policy's proposals and grounding Γ come from (s2d_jax/rl/perception.py):
     # "learned" runs the detector and grounding head the 'detect' stage trains on the
     # rendered RGB inside the rollout; "oracle" takes the simulator's exact labels (the
@@ -525,6 +531,7 @@ class TrainConfig:
                  self.seed)
         _at_least(self, "reward_window log_every eval_every checkpoint_every", 1)
         _one_of(self.semantic_reward, SEMANTIC_REWARDS, "TrainConfig.semantic_reward")
+        _one_of(self.path_reward, PATH_REWARDS, "TrainConfig.path_reward")
         _one_of(self.perception, PERCEPTION_MODES, "TrainConfig.perception")
         check_reward_params(self.reward)
         check_model_env(self.model, fov_deg=self.env.camera.fov_deg,
@@ -647,6 +654,10 @@ _PRESETS: dict[str, TrainConfig] = {
                         eval_every=10),
         eval=EvalConfig(episodes=256),
         log_every=25, eval_every=100, checkpoint_every=200,
+        # Path penalties paid per episode, not per step: with the paper's per-step form GRPO
+        # collapsed to an immediate STOP on this benchmark (rl/rewards.py; docs/RESULTS.md,
+        # "AerialVLN on one NVIDIA H200").
+        path_reward="episode",
     ),
     # The whole aerialvln pipeline on a 2-core CPU in under 3 minutes (a test): the
     # benchmark's city, routes, rules and horizons at tiny model and image sizes, and
@@ -664,7 +675,7 @@ _PRESETS: dict[str, TrainConfig] = {
                         minibatches=1, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=2),
         eval=EvalConfig(episodes=4, splits=("val_unseen",)),
-        log_every=1, eval_every=2, checkpoint_every=2,
+        log_every=1, eval_every=2, checkpoint_every=2, path_reward="episode",
     ),
 }
 

@@ -80,6 +80,7 @@ BAD_VALUES = [
     ("eval_every", 0, "TrainConfig.eval_every"),
     ("checkpoint_every", 0, "TrainConfig.checkpoint_every"),
     ("semantic_reward", "sum", "TrainConfig.semantic_reward"),
+    ("path_reward", "sum", "TrainConfig.path_reward"),
     ("env.preset", "carla", "EnvConfig.preset"),
     ("env.protocol", "r2r", "EnvConfig.protocol"),
     ("env.dynamics", "airsim", "EnvConfig.dynamics"),

@@ -1,5 +1,6 @@
 """Composite reward terms against hand-computed numbers."""
 
+import dataclasses
 import functools
 import math
 
@@ -105,7 +106,7 @@ EPS_G = 20.0  # the success radius
 
 
 @functools.partial(jax.jit, static_argnames=("window", "semantic"))
-def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute"):
+def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute", path_scale=1.0):
     """Scan composite_reward over a sequence: pos [T+1, 3], emb [T+1, E], dist [T+1]."""
     rs0 = R.init_reward_state(window, emb.shape[-1], pos[0], emb[0], txt)
 
@@ -113,7 +114,7 @@ def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute"):
         t = k + 1  # 0-based scan index k -> paper step t = k + 1
         rs, terms = R.composite_reward(rs, t, stop[k], dist[k], dist[k + 1], dist[0],
                                        pos[k + 1], emb[k + 1], txt, params, window, EPS_G,
-                                       semantic)
+                                       semantic, path_scale)
         return rs, (terms, rs.n_dev)
 
     return jax.lax.scan(body, rs0, jnp.arange(pos.shape[0] - 1))
@@ -228,6 +229,50 @@ def test_path_terms_follow_the_paper_including_its_gaps():
                          np.zeros(3, bool), jnp.asarray(E[1]), PARAMS, W)
     e1 = math.exp(-0.5)
     np.testing.assert_allclose(np.asarray(terms["revisit"]), [0.0, -e1, -e1], atol=1e-6)
+
+
+def test_episode_path_form_on_the_hand_sequence():
+    """path_scale = 1/T (TrainConfig.path_reward = "episode") divides both path penalties
+    and nothing else: the hand sequence above at T = 5."""
+    _, (terms, _) = _run(HAND_POS, HAND_EMB, HAND_DIST, HAND_STOP, jnp.asarray(E[0]), PARAMS,
+                         W, "absolute", 1.0 / 5)
+    terms = jax.tree.map(np.asarray, terms)
+    e1, e2 = math.exp(-0.5), math.exp(-1.0)
+    # deviation [0, −0.475, −0.97, 0, 0] / 5; revisit [0, 0, −e^{−0.5}, 0, −(e^{−1} + e^{−0.5})] / 5
+    np.testing.assert_allclose(terms["deviation"], [0, -0.095, -0.194, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(terms["revisit"], [0, 0, -e1 / 5, 0, -(e1 + e2) / 5], atol=1e-6)
+    # the other terms are those of the step form
+    np.testing.assert_allclose(terms["progress"], [0.1, -0.05, -0.02, 0.01, 0.81], atol=1e-6)
+    np.testing.assert_allclose(terms["semantic"], [0, 0, 0, 0.5, 0], atol=1e-6)
+    np.testing.assert_allclose(terms["goal"], [0, 0, 0, 0, 2.0], atol=1e-6)
+
+
+def test_episode_path_form_keeps_a_long_flight_bounded():
+    """200 steps straight away from the goal, 5 m a step (no revisit: δ_r = 3 m). With
+    d̄ clipped at 1 and w = 2 the counter's n̄ is 0.5 at t = 1 and 1 after, so the step
+    form's deviation sum is −λ_c (0.5 + 199) = −199.5; divided by T = 200 it is −0.9975,
+    inside the bound −λ_c = −1 for any horizon."""
+    t = 200
+    pos = np.zeros((t + 1, 3), np.float32)
+    pos[:, 0] = 5.0 * np.arange(t + 1)
+    pos[:, 2] = 10.0
+    emb = np.repeat(E[:1], t + 1, axis=0)
+    dist = (100.0 + 5.0 * np.arange(t + 1)).astype(np.float32)
+    args = (pos, emb, dist, np.zeros(t, bool), jnp.asarray(E[1]), PARAMS, W, "absolute")
+    step_sum = float(np.asarray(_run(*args)[1][0]["path"]).sum())
+    episode_sum = float(np.asarray(_run(*args, 1.0 / t)[1][0]["path"]).sum())
+    assert step_sum == pytest.approx(-199.5, abs=1e-3)
+    assert episode_sum == pytest.approx(-0.9975, abs=1e-5)
+
+
+def test_step_reward_binds_the_path_scale():
+    from s2d_jax.configs import preset
+    from s2d_jax.rl.grpo_step import step_reward
+
+    cfg = preset("smoke")  # GRPO horizon 12
+    assert step_reward(cfg).keywords["path_scale"] == 1.0
+    episode = dataclasses.replace(cfg, path_reward="episode")
+    assert step_reward(episode).keywords["path_scale"] == pytest.approx(1 / 12)
 
 
 def test_composite_first_steps_window():

@@ -79,6 +79,18 @@ def to_groups(x, g: int):
     return jnp.moveaxis(x, 0, 2)
 
 
+def step_reward(config: TrainConfig) -> Callable:
+    """``rewards.composite_reward`` with ``config``'s static choices bound: the window w,
+    ε_g (the env's success radius), the semantic term's form and the path term's scale
+    (1, or 1/T for ``path_reward = "episode"``, T the GRPO horizon). The rollout's step
+    hook and the bench's reward row both call it."""
+    horizon = config.grpo.horizon or config.env.max_steps
+    path_scale = 1.0 / horizon if config.path_reward == "episode" else 1.0
+    return functools.partial(rewards.composite_reward, window=config.reward_window,
+                             eps_g=config.env.success_radius,
+                             semantic=config.semantic_reward, path_scale=path_scale)
+
+
 def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callable,
                    mesh: Mesh | None = None) -> GRPOFns:
     """The GRPO functions for ``config`` (module docstring). ``env_for(state.perception)
@@ -94,10 +106,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
     encode_views = jax.vmap(functools.partial(clip.encode_image,
                                               compute_dtype=config.clip.compute_dtype),
                             in_axes=(None, 0))
-    step_terms = jax.vmap(
-        functools.partial(rewards.composite_reward, window=config.reward_window,
-                          eps_g=env_cfg.success_radius, semantic=config.semantic_reward),
-        in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    step_terms = jax.vmap(step_reward(config), in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
 
     def grpo_init(bc_params, clip_params, key, perception=None) -> TrainState:
         # Fresh buffers: the step donates its state, and callers keep using ``bc_params``.

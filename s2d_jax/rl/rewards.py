@@ -35,6 +35,18 @@ paper's:
 * the revisit test needs |ẑ_{t+1} − ẑ_j| ≤ δ_h, so with δ_h = 2 m a single 3 m vertical step
   (the OpenFly preset's up/down) is never a revisit of the cell below, while flying up and
   back down is (the return matches the observation two steps back).
+
+The paper bounds each path penalty per step (n̄, d̄ ∈ [0, 1]) and says the terms are thereby
+"bounded independently of route length". Summed over an episode they are not: the
+deviation penalty can reach λ_c per step, the revisit penalty λ_r / (e^μ − 1), so over
+T steps the path term scales with T while the progress term telescopes to at most λ_p.
+On aerialvln-synth (T = 200) that decides GRPO: a BC policy that rarely succeeds pays
+about −2.9 of path penalty an episode against +0.25 of progress, so stopping at once
+(return 0) has the best group-relative advantage and the policy collapses to STOP
+(docs/RESULTS.md, "AerialVLN on one NVIDIA H200"). ``path_scale = 1/T``
+(``TrainConfig.path_reward = "episode"``) divides both penalties by the horizon, so their
+episode sum stays within −(λ_c + λ_r / (e^μ − 1)) for any route length, the bound the
+paper's sentence intends; ``"step"`` (default) is the equation as written.
 """
 
 from __future__ import annotations
@@ -162,14 +174,16 @@ def init_reward_state(window: int, embed_dim: int, pos0, emb0, txt_emb) -> Rewar
 
 def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_next_est,
                      emb_next, txt_emb, params: RewardParams, window: int, eps_g,
-                     semantic: str = "delta"):
+                     semantic: str = "delta", path_scale: float = 1.0):
     """One step of the composite reward (paper Eq. r_t) and the state update.
 
     t [] int: 1-based step of the action just taken; is_stop [] bool; d_t, d_next,
     d_start [] distances d(s_t, g), d(s_{t+1}, g), d(s_1, g) (privileged, simulator
     side); pos_next_est [3] estimated position q̂_{t+1}; emb_next [E] ψ_I(I_{t+1});
     txt_emb [E] ψ_T(L); eps_g [] the success radius (the paper's ε_g); ``semantic``
-    (static) "delta" or "absolute" (module docstring). Returns (rstate_next, terms) with
+    (static) "delta" or "absolute" (module docstring); ``path_scale`` multiplies both
+    path-compliance penalties (1: the paper's per-step form; 1/T: the episode form of
+    ``TrainConfig.path_reward``, module docstring). Returns (rstate_next, terms) with
     scalar terms "progress", "goal", "semantic", "path" (= "revisit" + "deviation") and
     "total".
     """
@@ -191,11 +205,13 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
     t_w = jnp.maximum(1, t - w)
     j = rstate.step_hist
     in_win = rstate.hist_mask & (j >= t_w) & (j <= t - 1)
-    r_rev = revisit_penalty(pos_next_est, rstate.pos_hist, emb_next, rstate.emb_hist,
-                            t - j, in_win, p.delta_r, p.delta_h, p.rho_v, p.mu, p.lam_r)
+    r_rev = path_scale * revisit_penalty(pos_next_est, rstate.pos_hist, emb_next,
+                                         rstate.emb_hist, t - j, in_win, p.delta_r,
+                                         p.delta_h, p.rho_v, p.mu, p.lam_r)
 
     n_next = deviation_update(rstate.n_dev, d_t, d_next, p.eps_d)
-    r_dev = deviation_penalty(n_next, normalized_distance(d_next, d_start, p.eps_n), w, p.lam_c)
+    r_dev = path_scale * deviation_penalty(n_next, normalized_distance(d_next, d_start, p.eps_n),
+                                           w, p.lam_c)
 
     # Push observation t+1 into slot t % W (overwrites j = t + 1 − W = t − w, which
     # leaves the window at step t + 1).
