@@ -179,6 +179,24 @@ def test_precompiler_compiles_ahead_and_reraises_in_the_caller(caplog):
     off.wait("f")
 
 
+def test_bc_diagnosis_of_the_smoke_run(full_run, tmp_path):
+    """experiments.bc_diagnosis reads the run's BC checkpoint and flies both rollouts."""
+    from experiments import bc_diagnosis
+
+    run_dir, _ = full_run
+    out = tmp_path / "diag.json"
+    assert bc_diagnosis.main([run_dir, "--episodes", "3", "--steps", "8", "--json",
+                              str(out)]) == 0
+    rec = json.loads(out.read_text())
+    for name in ("teacher_forced", "free_flight"):
+        r = rec[name]
+        assert 1 <= r["live_steps"] <= 3 * 8
+        assert np.array(r["confusion"]).sum() == r["live_steps"]
+        assert len(r["first_disagreement"]) == 3 and len(r["last_action"]) == 3
+    assert bc_diagnosis.main([str(tmp_path), "--episodes", "3"]) == 2  # not a run dir
+    assert bc_diagnosis.main([run_dir, "--split", "nosuch"]) == 2
+
+
 def test_grpo_from_bc_reproduces_the_runs_grpo_and_evaluation(full_run, tmp_path):
     """experiments.grpo_from_bc with no overrides reruns the run's GRPO stage from its BC and
     CLIP checkpoints with the run's keys, so its evaluation equals the run's results.json;
