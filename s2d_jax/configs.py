@@ -270,6 +270,12 @@ class TaskConfig:
     min_repeats: int = 0  # route landmarks an episode must refer to as "the next ..."
     pass_then_turn: bool = False  # every route passes a landmark before turning at a later one
     hide_first_landmark: bool = False  # the first sub-goal's landmark is not in the start views
+    # The opening clause's climb or descent (envs/routes.py). 0: the cruise altitude z_c is
+    # drawn uniformly in [altitude_min, altitude_max] whatever z₀, so "climb" says nothing of
+    # how far and a "level" opening may still hide one vertical step. > 0: "climb" and
+    # "descend" mean exactly this many metres and a level opening keeps z₀
+    # (z_c ∈ {z₀ − s, z₀, z₀ + s} within the altitude range), so the words decide it.
+    stated_climb: float = 0.0
 
     def __post_init__(self):
         _at_least(self, "duplicate_landmarks min_repeats", 0)
@@ -283,6 +289,7 @@ class TaskConfig:
         _at_least(self, "max_subgoals", self.min_subgoals)
         _positive(self, "altitude_min")
         _at_least(self, "altitude_max", self.altitude_min)
+        _in_range(self, "stated_climb", 0.0, self.altitude_max - self.altitude_min)
         _at_least(self, "max_tokens", 16)
         _at_least(self, "max_ref_len", 8)
         _at_least(self, "num_train_scenes num_eval_scenes", 1)
@@ -581,9 +588,13 @@ AERIALVLN_ENV = EnvConfig(
 
 # The aerialvln-synth benchmark with the harder tasks on (envs/task_rules.py): 4 landmarks
 # of a city repeat another's category and colour, every route passes a landmark before it
-# turns at a later one, and the first landmark is out of the start views.
+# turns at a later one, and the first landmark is out of the start views. The opening's
+# climb is a fixed 10 m (5 vertical steps), so that how far to climb is in the words: with
+# z_c unstated a cloned policy left the route's altitude in its first steps (docs/RESULTS.md,
+# "AerialVLN on one NVIDIA H200").
 AERIALVLN_TASK = dataclasses.replace(AERIALVLN_ENV.task, duplicate_landmarks=4,
-                                     pass_then_turn=True, hide_first_landmark=True)
+                                     pass_then_turn=True, hide_first_landmark=True,
+                                     stated_climb=10.0)
 # Horizon of BC and GRPO on aerialvln: covers the 95th percentile of the expert's actions
 # over train episodes (measured with rl.route_report.expert_steps; README, "AerialVLN").
 AERIALVLN_HORIZON = 200

@@ -6,13 +6,13 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from s2d_jax.configs import AERIALVLN_HORIZON, preset
 from s2d_jax.envs import splits
 from s2d_jax.rl import route_report
-
 
 
 @pytest.mark.parametrize("split", splits.SPLITS)
@@ -40,6 +40,52 @@ def test_training_horizon_covers_the_expert_routes():
     smoke = preset("aerialvln_smoke")
     assert smoke.bc.horizon == smoke.grpo.horizon == AERIALVLN_HORIZON
     assert smoke.env.task == cfg.env.task and smoke.env.max_steps >= steps.max() + 2
+
+
+@pytest.mark.parametrize("z0, u, want", [
+    # range [10, 30], step 10. z0 15: options 15, 25 (5 is below) -> u 0.2 rank 0, 0.7 rank 1
+    (15.0, 0.2, 15.0), (15.0, 0.7, 25.0),
+    # z0 20: 10, 20, 30 all inside -> ranks floor(3u) = 0, 1, 2
+    (20.0, 0.1, 10.0), (20.0, 0.5, 20.0), (20.0, 0.9, 30.0),
+    # z0 25: 15, 25 (35 is above)
+    (25.0, 0.3, 15.0), (25.0, 0.6, 25.0),
+])
+def test_stated_cruise_by_hand(z0, u, want):
+    from s2d_jax.envs.routes import _stated_cruise
+
+    assert float(_stated_cruise(jnp.float32(z0), jnp.float32(u), 10.0, 10.0, 30.0)) == want
+
+
+def _opening(words: list[str]) -> str:
+    """The opening clause's kind from its first words (language.TEMPLATES)."""
+    if words[0] in ("climb", "take", "ascend") or words[:2] == ["go", "up"]:
+        return "climb"
+    if words[0] in ("descend", "lower") or words[:2] == ["go", "down"]:
+        return "descend"
+    return "level"
+
+
+def test_the_opening_climb_is_stated():
+    """With stated_climb = 10 m (the aerialvln presets) every route's first leg climbs
+    exactly 10 m, descends 10 m or stays at z0, and the opening clause says which."""
+    from s2d_jax.envs import language
+
+    env = preset("aerialvln").env
+    assert env.task.stated_climb == 10.0
+    eps = jax.device_get(splits.make_split("train", 32, env))
+    vocab = language.default_vocabulary()
+    kinds = []
+    for i in range(32):
+        rows = eps.reference[i, :int(eps.reference_len[i])]
+        moved = np.linalg.norm(rows[:, :2] - rows[0, :2], axis=-1) > 1e-3
+        z_cruise = rows[np.argmax(moved) - 1, 2]  # the last row above the start
+        dz = float(z_cruise - eps.start_pose[i, 2])
+        words = [vocab.words[t] for t, m in zip(eps.tokens[i], eps.token_mask[i])
+                 if m and t > language.EOS]
+        kind = {10.0: "climb", -10.0: "descend", 0.0: "level"}[round(dz, 3)]
+        assert _opening(words) == kind, (dz, " ".join(words))
+        kinds.append(kind)
+    assert set(kinds) == {"climb", "descend", "level"}
 
 
 def test_entry_point_defaults_to_the_aerialvln_preset(capsys):
@@ -99,4 +145,5 @@ def test_aerialvln_smoke_runs_the_whole_pipeline(tmp_path):
     recorded = g.horizon * g.episodes_per_iter * g.group_size * sum(per_step.values())
     mem = analyse(trainer, "grpo")
     print(f"grpo peak {mem['peak'] / 2**20:.1f} MiB, recorded {recorded / 2**20:.1f} MiB")
-    assert recorded <= mem["peak"] <= 8 * recorded + 256 * 2**20, ({k: mem[k] for k in ("peak", "temp")}, recorded)
+    assert recorded <= mem["peak"] <= 8 * recorded + 256 * 2**20, (
+        {k: mem[k] for k in ("peak", "temp")}, recorded)

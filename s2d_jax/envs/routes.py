@@ -7,8 +7,9 @@ a box. An episode:
 
 * starts on a street (or at an intersection) behind the first sub-goal's
   intersection, at altitude z₀, yaw a multiple of the preset's turn increment;
-* climbs/descends to a cruise altitude z_c, then visits 1..G sub-goal
-  intersections, each beside a landmark, by straight hops of whole blocks;
+* climbs/descends to a cruise altitude z_c (uniform, or z₀ ± ``stated_climb`` or z₀ when
+  that is set, so that the opening's "climb" / "descend" says how far), then visits 1..G
+  sub-goal intersections, each beside a landmark, by straight hops of whole blocks;
 * ends at a landmark beside the last intersection reached: either above it
   (goal_height_above over its top, approached along the street to the
   landmark's axis, then a vertical leg, then straight over it) or beside it in
@@ -159,6 +160,17 @@ def _expert_cost(live, seg, yaw0, preset: str):
     return 1.0 + jnp.sum(jnp.where(horiz, turns + fwd, 0.0) + jnp.where(live, vert, 0.0))
 
 
+def _stated_cruise(z0, u, step: float, lo: float, hi: float):
+    """Cruise altitude of ``TaskConfig.stated_climb`` = ``step``: z₀ − step, z₀ or z₀ + step
+    with equal odds among those inside [lo, hi] (z₀ itself always is), picked by the
+    uniform ``u``; the opening clause then says "descend", nothing or "climb"."""
+    opts = jnp.asarray([-step, 0.0, step], jnp.float32)
+    ok = (z0 + opts >= lo - 1e-4) & (z0 + opts <= hi + 1e-4)
+    rank = jnp.floor(u * jnp.sum(ok)).astype(jnp.int32)  # the rank-th allowed option
+    pick = jnp.argmax(ok & (jnp.cumsum(ok) - 1 == rank))
+    return z0 + opts[pick]
+
+
 _NU = 8  # scalar uniforms of a candidate (u[0..7]), then 2G+3 phrasing draws, then picks
 
 
@@ -191,6 +203,8 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
         d = pitch * (lo + (hi - lo) * u[2])
     start_xy = node_xy[0] - u_in[0].astype(jnp.float32) * d
     z0, zc = t.altitude_min + (t.altitude_max - t.altitude_min) * u[3:5]
+    if t.stated_climb > 0:
+        zc = _stated_cruise(z0, u[4], t.stated_climb, t.altitude_min, t.altitude_max)
     n_turns = int(round(2 * np.pi / mo["turn"]))
     yaw0 = actions.wrap_angle(jnp.floor(u[5] * n_turns) * mo["turn"])
     # Goal: above the landmark (approach along a street to its axis) or beside it.
