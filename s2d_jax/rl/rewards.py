@@ -205,14 +205,13 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
     t_w = jnp.maximum(1, t - w)
     j = rstate.step_hist
     in_win = rstate.hist_mask & (j >= t_w) & (j <= t - 1)
-    r_rev = revisit_penalty(pos_next_est, rstate.pos_hist, emb_next, rstate.emb_hist,
-                            t - j, in_win, p.delta_r, p.delta_h, p.rho_v, p.mu, p.lam_r)
+    r_rev = path_scale * revisit_penalty(pos_next_est, rstate.pos_hist, emb_next,
+                                         rstate.emb_hist, t - j, in_win, p.delta_r,
+                                         p.delta_h, p.rho_v, p.mu, p.lam_r)
 
     n_next = deviation_update(rstate.n_dev, d_t, d_next, p.eps_d)
-    r_dev = deviation_penalty(n_next, normalized_distance(d_next, d_start, p.eps_n), w, p.lam_c)
-    # The paper's form (a static 1) traces exactly as before the option existed.
-    if not (isinstance(path_scale, (int, float)) and path_scale == 1.0):
-        r_rev, r_dev = path_scale * r_rev, path_scale * r_dev
+    r_dev = path_scale * deviation_penalty(n_next, normalized_distance(d_next, d_start, p.eps_n),
+                                           w, p.lam_c)
 
     # Push observation t+1 into slot t % W (overwrites j = t + 1 − W = t − w, which
     # leaves the window at step t + 1).
