@@ -6,6 +6,7 @@ them again on a 2-core machine. Within the session, modules share one smoke-pres
 trainer (``smoke_trainer``), its compiled steps included.
 """
 
+import gc
 import os
 import shutil
 import subprocess
@@ -74,9 +75,26 @@ def pytest_unconfigure(config):
         shutil.rmtree(runs[1], ignore_errors=True)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Frees every compiled program when a module ends (``jax.clear_caches``).
+
+    XLA's CPU backend maps each compiled kernel's code and data as separate memory
+    mappings (about three a kernel: a smoke split's scene and route samplers alone take
+    ~1,150), and jitted functions held by session fixtures or module-level caches keep
+    theirs for the whole process. The suite reached Linux's default ``vm.max_map_count``
+    (65,530) in one process: the next compile's mmap failed and XLA aborted or segfaulted
+    inside ``backend_compile_and_load`` / ``put_executable_and_time`` (reproduced with the
+    limit lowered to 9,000: the same abort in a module run alone). Programs a later module
+    needs again come back from the persistent cache."""
+    yield
+    jax.clear_caches()
+    gc.collect()
+
+
 # The smoke preset with one evaluation split: the configuration of tests/test_main_job.py and
-# tests/test_train.py. One trainer for the session, so both modules run the same compiled
-# steps (compiling the BC or GRPO step takes about a minute on 2 cores).
+# tests/test_train.py. One trainer per module (its trace counters start at zero in each); the
+# compiled steps of the second module come from the persistent cache.
 SMOKE_OVERRIDES = {"eval.splits": "val_unseen"}
 
 
@@ -113,7 +131,7 @@ def smoke_detector(smoke_detector_run):
     return smoke_detector_run[0]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def smoke_trainer(smoke_config):
     from s2d_jax.rl.train import make_train
 

@@ -522,17 +522,7 @@ def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, bc_run, grpo_batch)
     cases = (("bc", trainer.bc_step, bc_run[1]),
              ("grpo", lambda s, k: trainer.grpo_step(s, k, KNOBS), grpo_batch[0]))
     for name, step, state in cases:
-        # Not written to the persistent cache: on jax 0.10.2's CPU backend, serialising this
-        # vmapped step (learned perception inside) aborted the process in
-        # compilation_cache.put_executable_and_time, twice at the same call, in CI runs
-        # from a fresh clone; compiling and running it is unaffected.
-        write_floor = jax.config.jax_persistent_cache_min_compile_time_secs
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
-        try:
-            both = jax.device_get(jax.jit(jax.vmap(step, in_axes=(None, 0)))(copy(state),
-                                                                               keys))
-        finally:
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", write_floor)
+        both = jax.device_get(jax.jit(jax.vmap(step, in_axes=(None, 0)))(copy(state), keys))
         old = jax.device_get(state.params)
         for i in range(2):
             new, m = jax.device_get(step(copy(state), keys[i]))

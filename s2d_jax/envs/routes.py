@@ -321,7 +321,7 @@ def sample_episode(key: jax.Array, env_cfg: EnvConfig, scene: Scene) -> Episode:
     return sample_episode_and_valid(key, env_cfg, scene)[0]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # bounded: each entry holds a compiled program
 def _batched(env_cfg: EnvConfig):
     return jax.jit(jax.vmap(lambda scene, key: sample_episode_and_valid(key, env_cfg, scene)))
 

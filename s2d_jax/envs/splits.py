@@ -65,7 +65,7 @@ def scene_from_seed(seed, env_cfg: EnvConfig) -> Scene:
     return scene_lib.generate_scene(key, env_cfg.scene, env_cfg.task.duplicate_landmarks)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # bounded: each entry holds a compiled program
 def _scene_fn(env_cfg: EnvConfig):
     return jax.jit(lambda seed: scene_from_seed(seed, env_cfg))
 
