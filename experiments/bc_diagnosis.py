@@ -64,27 +64,16 @@ def diagnose(run_dir: str, stage: str = "bc", split: str = "val_unseen", episode
     from s2d_jax.configs import from_dict
     from s2d_jax.envs import actions
     from s2d_jax.envs import splits as env_splits
-    from s2d_jax.experiment import stage_keys
-    from s2d_jax.rl import detect, rollout
-    from s2d_jax.rl.checkpoint import stage_checkpointer
+    from s2d_jax.experiment import restore_trained, stage_keys
+    from s2d_jax.rl import rollout
     from s2d_jax.rl.train import make_train
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
     cfg = from_dict(saved)
     trainer = make_train(cfg)
-    _, k_init, k_bc, k_grpo, k_eval, _ = stage_keys(cfg.seed)
-    params0 = trainer.init_params(k_init)
-    det = None
-    if cfg.perception == "learned":
-        det_like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
-        det, _ = stage_checkpointer(run_dir, "detect", saved).restore(det_like)
-    like = trainer.bc_init(params0, k_bc, det)
-    if stage == "grpo":
-        from s2d_jax.rl import clip
-        clip_like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
-        like = trainer.grpo_init(params0, clip_like, k_grpo, det)
-    state, _ = stage_checkpointer(run_dir, stage, saved).restore(like)
+    k_eval = stage_keys(cfg.seed)[4]
+    det, state = restore_trained(run_dir, saved, trainer, stage)
     env, reset_batch = trainer.env_for(det)
     eps = env_splits.make_split(split, episodes, cfg.env)
     horizon = steps or cfg.env.max_steps

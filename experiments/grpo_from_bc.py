@@ -85,20 +85,14 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
 
     from s2d_jax.envs import splits as env_splits
     from s2d_jax.envs.metrics import summarize
-    from s2d_jax.experiment import stage_keys
-    from s2d_jax.rl import clip, detect
+    from s2d_jax.experiment import restore_trained, stage_keys
+    from s2d_jax.rl import clip
     from s2d_jax.rl.checkpoint import stage_checkpointer
     from s2d_jax.rl.grpo_step import grpo_knobs
 
     # The main job's keys: the same GRPO and evaluation streams.
-    _, k_init, k_bc, k_grpo, k_eval, _ = stage_keys(cfg.seed)
-    params0 = trainer.init_params(k_init)
-    det = None  # the run's frozen detector (learned perception)
-    if cfg.perception == "learned":
-        det_like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
-        det, _ = stage_checkpointer(run_dir, "detect", saved_json).restore(det_like)
-    bc_state, _ = stage_checkpointer(run_dir, "bc", saved_json).restore(
-        trainer.bc_init(params0, k_bc, det))
+    _, _, _, k_grpo, k_eval, _ = stage_keys(cfg.seed)
+    det, bc_state = restore_trained(run_dir, saved_json, trainer, "bc")
     like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
     clip_params, _ = stage_checkpointer(run_dir, "clip", saved_json).restore(like)
     state = trainer.grpo_init(bc_state.params, clip_params, k_grpo, det)

@@ -130,6 +130,30 @@ def stage_keys(seed: int) -> tuple:
     return tuple(jax.random.fold_in(root, i) for i in range(6))
 
 
+def restore_trained(run_dir: str, saved: dict, trainer, stage: str = "bc") -> tuple:
+    """(frozen detector parameters or None, train state) of a run directory's last ``bc`` or
+    ``grpo`` checkpoint, for the tools that read a finished (or cut) run: the like-trees are
+    built under the run's own keys (``stage_keys``), as ``run`` builds them. ``saved`` is
+    the run's ``config.json``; ``trainer`` is ``make_train`` of that config (or of one of
+    the same ``static_config``)."""
+    if stage not in ("bc", "grpo"):
+        raise ValueError(f"stage: expected 'bc' or 'grpo', got {stage!r}")
+    cfg = trainer.config
+    _, k_init, k_bc, k_grpo, _, _ = stage_keys(cfg.seed)
+    params0 = trainer.init_params(k_init)
+    det = None
+    if cfg.perception == "learned":
+        det_like = detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect)
+        det, _ = stage_checkpointer(run_dir, "detect", saved).restore(det_like)
+    if stage == "bc":
+        like = trainer.bc_init(params0, k_bc, det)
+    else:
+        clip_like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
+        like = trainer.grpo_init(params0, clip_like, k_grpo, det)
+    state, _ = stage_checkpointer(run_dir, stage, saved).restore(like)
+    return det, state
+
+
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         progress: bool = True, precompile: bool | None = None, trainer=None) -> dict:
     """Run the requested stages in ``run_dir``; returns the results dict.

@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
@@ -195,6 +196,29 @@ def test_bc_diagnosis_of_the_smoke_run(full_run, tmp_path):
         assert len(r["first_disagreement"]) == 3 and len(r["last_action"]) == 3
     assert bc_diagnosis.main([str(tmp_path), "--episodes", "3"]) == 2  # not a run dir
     assert bc_diagnosis.main([run_dir, "--split", "nosuch"]) == 2
+
+
+def test_restore_trained_reads_the_stage_it_names(full_run, config, smoke_trainer):
+    """The restore helper of the run-reading tools (bc_diagnosis, grpo_from_bc) returns each
+    stage's last checkpoint: BC after ``bc.steps`` updates, GRPO after ``grpo.iterations``
+    with π_ref = the BC policy it started from, and the one frozen detector in both."""
+    from s2d_jax.experiment import restore_trained
+
+    run_dir, _ = full_run
+    with open(os.path.join(run_dir, "config.json")) as f:
+        saved = json.load(f)
+    det_bc, bc = restore_trained(run_dir, saved, smoke_trainer, "bc")
+    det_g, grpo = restore_trained(run_dir, saved, smoke_trainer, "grpo")
+    assert int(bc.step) == config.bc.steps and int(grpo.step) == config.grpo.iterations
+    assert (det_bc is None) == (config.perception == "oracle")
+    leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]
+    for a, b in zip(leaves(grpo.ref_params), leaves(bc.params)):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves(grpo.params), leaves(bc.params)))
+    for a, b in zip(leaves(det_g), leaves(det_bc)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="stage"):
+        restore_trained(run_dir, saved, smoke_trainer, "eval")
 
 
 def test_grpo_from_bc_reproduces_the_runs_grpo_and_evaluation(full_run, tmp_path):
