@@ -2,8 +2,9 @@
 
 The cache lets the subprocess tests (sharding, the main job's CLI) and modules
 that build identical programs reuse compiled executables instead of compiling
-them again on a 2-core machine. Within the session, modules share one smoke-preset
-trainer (``smoke_trainer``), its compiled steps included.
+them again on a 2-core machine: every module's compiled programs are freed when it ends
+(``_release_compiled_programs``), and a module that builds the smoke-preset trainer
+(``smoke_trainer``, one per module) loads its steps from this cache.
 """
 
 import gc

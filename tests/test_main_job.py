@@ -201,7 +201,8 @@ def test_bc_diagnosis_of_the_smoke_run(full_run, tmp_path):
 def test_restore_trained_reads_the_stage_it_names(full_run, config, smoke_trainer):
     """The restore helper of the run-reading tools (bc_diagnosis, grpo_from_bc) returns each
     stage's last checkpoint: BC after ``bc.steps`` updates, GRPO after ``grpo.iterations``
-    with π_ref = the BC policy it started from, and the one frozen detector in both."""
+    with π_ref = the BC policy it started from, and the detect stage's detector, the one
+    frozen inside both stages' checkpoints."""
     from s2d_jax.experiment import restore_trained
 
     run_dir, _ = full_run
@@ -215,8 +216,10 @@ def test_restore_trained_reads_the_stage_it_names(full_run, config, smoke_traine
     for a, b in zip(leaves(grpo.ref_params), leaves(bc.params)):
         np.testing.assert_array_equal(a, b)
     assert any(not np.array_equal(a, b) for a, b in zip(leaves(grpo.params), leaves(bc.params)))
-    for a, b in zip(leaves(det_g), leaves(det_bc)):
-        np.testing.assert_array_equal(a, b)
+    assert leaves(det_bc) and len(leaves(det_g)) == len(leaves(det_bc))
+    for frozen in (bc.perception, grpo.perception):  # read from the bc and grpo checkpoints
+        for a, b in zip(leaves(frozen), leaves(det_bc), strict=True):
+            np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="stage"):
         restore_trained(run_dir, saved, smoke_trainer, "eval")
 
