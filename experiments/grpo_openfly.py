@@ -74,10 +74,10 @@ def parse_args(argv=None, default_preset: str = "quick",
     p.add_argument("--stages", default="clip,detect,bc,grpo,eval",
                    help="comma-separated subset of clip,detect,bc,grpo,eval (default: all)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    p.add_argument("--precompile", default="auto", choices=("auto", "on", "off"),
+    p.add_argument("--precompile", default="on", choices=("on", "off"),
                    help="compile the BC and GRPO steps and the evaluation rollouts in a "
-                        "background thread while the earlier stages run (auto: on for a GPU "
-                        "or TPU, off on CPU, where compiling competes for the same cores)")
+                        "background thread while the earlier stages run (default: on, on a "
+                        "CPU too, where XLA leaves part of the second core idle)")
     return p.parse_args(argv)
 
 
@@ -117,7 +117,7 @@ def main(argv=None, **parser_kwargs) -> int:
 
     t0 = time.time()
     try:
-        precompile = {"auto": None, "on": True, "off": False}[args.precompile]
+        precompile = args.precompile == "on"
         results = run(config, run_dir, stages, resume=args.resume,
                       progress=not args.no_progress, precompile=precompile)
     except ValueError as err:

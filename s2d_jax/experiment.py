@@ -155,7 +155,7 @@ def restore_trained(run_dir: str, saved: dict, trainer, stage: str = "bc") -> tu
 
 
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
-        progress: bool = True, precompile: bool | None = None, trainer=None) -> dict:
+        progress: bool = True, precompile: bool = True, trainer=None) -> dict:
     """Run the requested stages in ``run_dir``; returns the results dict.
 
     ``trainer``: a :func:`make_train` result to reuse (its compiled steps), built for a
@@ -163,11 +163,10 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     evaluation and the traced GRPO knobs); default: a new one for ``config``.
     With ``precompile`` the BC step, the GRPO step and the evaluation rollouts compile in a
     background thread while earlier stages run (see ``Precompiler``); results are the same.
-    ``None`` means on for an accelerator and off on a CPU backend, where the compiler and
-    the computation compete for the same cores.
+    On by default, on a CPU backend too: XLA:CPU keeps about one and a half of two cores
+    busy, and the compiles that must happen anyway fill the rest (the ``quick`` preset on a
+    2-core EPYC: 10 min 53 s against 12 min 34 s, the same numbers; docs/PERFORMANCE.md).
     """
-    if precompile is None:
-        precompile = jax.default_backend() != "cpu"
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {unknown}; expected a subset of {STAGES}")
