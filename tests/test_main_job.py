@@ -194,6 +194,14 @@ def test_bc_diagnosis_of_the_smoke_run(full_run, tmp_path):
         assert 1 <= r["live_steps"] <= 3 * 8
         assert np.array(r["confusion"]).sum() == r["live_steps"]
         assert len(r["first_disagreement"]) == 3 and len(r["last_action"]) == 3
+    # --stage grpo reads the GRPO checkpoint of the same run (the policy after GRPO)
+    out_grpo = tmp_path / "diag_grpo.json"
+    assert bc_diagnosis.main([run_dir, "--stage", "grpo", "--episodes", "3", "--steps", "8",
+                              "--json", str(out_grpo)]) == 0
+    rec_grpo = json.loads(out_grpo.read_text())
+    assert rec_grpo["stage"] == "grpo" and rec["stage"] == "bc"
+    # teacher forcing flies the expert: both stages' rollouts see the same labels
+    assert (rec_grpo["teacher_forced"]["live_steps"] == rec["teacher_forced"]["live_steps"])
     assert bc_diagnosis.main([str(tmp_path), "--episodes", "3"]) == 2  # not a run dir
     assert bc_diagnosis.main([run_dir, "--split", "nosuch"]) == 2
 
