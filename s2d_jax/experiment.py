@@ -165,7 +165,8 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     background thread while earlier stages run (see ``Precompiler``); results are the same.
     On by default, on a CPU backend too: XLA:CPU keeps about one and a half of two cores
     busy, and the compiles that must happen anyway fill the rest (the ``quick`` preset on a
-    2-core EPYC: 10 min 53 s against 12 min 34 s, the same numbers; docs/PERFORMANCE.md).
+    2-core EPYC: 64–101 s shorter, the same numbers, ~1 GB more peak memory;
+    docs/PERFORMANCE.md).
     """
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
