@@ -164,12 +164,7 @@ def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
         got = rec["eval"][str(seed)]["val_unseen"]
         for k in ("sr", "osr", "spl"):
             assert got[k] == pytest.approx(one[k], abs=1e-6)
-        # Parameters that agree only to 2e-4 can flip a greedy near-tie late in a failed
-        # episode: on a Zen 4 EPYC one such flip moved the mean NE of the 4 episodes by
-        # 0.07 m (177.145 against 177.215; a vertical step changes the 3-D distance of a
-        # pose ~177 m away by about that much). Another seed's or key's policy misses by
-        # metres to tens of metres.
-        assert got["ne"] == pytest.approx(one["ne"], abs=0.25)
+        assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
 
 
 def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
@@ -192,12 +187,7 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
         got = clean["per_seed"][str(seed)]["val_unseen"]
         for k in ("sr", "osr", "spl"):
             assert got[k] == pytest.approx(one[k], abs=1e-6)
-        # Parameters that agree only to 2e-4 can flip a greedy near-tie late in a failed
-        # episode: on a Zen 4 EPYC one such flip moved the mean NE of the 4 episodes by
-        # 0.07 m (177.145 against 177.215; a vertical step changes the 3-D distance of a
-        # pose ~177 m away by about that much). Another seed's or key's policy misses by
-        # metres to tens of metres.
-        assert got["ne"] == pytest.approx(one["ne"], abs=0.25)
+        assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
 
 
 def test_resume_recomputes_nothing(runs, tiny):
