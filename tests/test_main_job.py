@@ -200,8 +200,12 @@ def test_bc_diagnosis_of_the_smoke_run(full_run, tmp_path):
                               "--json", str(out_grpo)]) == 0
     rec_grpo = json.loads(out_grpo.read_text())
     assert rec_grpo["stage"] == "grpo" and rec["stage"] == "bc"
-    # teacher forcing flies the expert: both stages' rollouts see the same labels
-    assert (rec_grpo["teacher_forced"]["live_steps"] == rec["teacher_forced"]["live_steps"])
+    # teacher forcing flies the expert: both stages' rollouts see the same labels (the
+    # confusion matrices' row sums count each expert label)
+    tf, tf_grpo = rec["teacher_forced"], rec_grpo["teacher_forced"]
+    assert tf_grpo["live_steps"] == tf["live_steps"]
+    np.testing.assert_array_equal(np.array(tf_grpo["confusion"]).sum(1),
+                                  np.array(tf["confusion"]).sum(1))
     assert bc_diagnosis.main([str(tmp_path), "--episodes", "3"]) == 2  # not a run dir
     assert bc_diagnosis.main([run_dir, "--split", "nosuch"]) == 2
 
