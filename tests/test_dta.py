@@ -42,6 +42,28 @@ def test_select_key_frames_0_1_many():
     assert idx.tolist() == [1, 2] and valid.tolist() == [True, True]
 
 
+
+def test_select_key_frames_breaks_near_ties_by_recency():
+    # Four valid slots of a ring buffer holding frames τ = 4, 5, 6, 3 (slot order). α is
+    # uniform up to float rounding (0.25 + 3e-8 in slot 1, 0.25 − 1.5e-8 in slot 3): the
+    # bonus ε·(τ − 6) = 2^-20 · (−2, −1, 0, −3) ≈ (−1.9e-6, −9.5e-7, 0, −2.9e-6) outweighs
+    # the rounding, so the newest frames win: slot 2 (τ 6), then slot 1 (τ 5).
+    alpha = jnp.array([0.25, 0.25 + 3e-8, 0.25, 0.25 - 1.5e-8])
+    step = jnp.array([4, 5, 6, 3], jnp.int32)
+    mask = jnp.ones(4, bool)
+    idx, valid = D.select_key_frames(alpha, mask, 2, step)
+    assert idx.tolist() == [2, 1] and valid.tolist() == [True, True]
+    # without the frame times the rounding decides: slot 1 (the largest), then slot 0
+    assert D.select_key_frames(alpha, mask, 2)[0].tolist() == [1, 0]
+    # a real difference still wins over recency: α 0.3 at the oldest frame (slot 3, τ 3)
+    # scores 0.3 − 2.9e-6 > 0.25; then the newest, slot 2
+    alpha = jnp.array([0.25, 0.25, 0.25, 0.3])
+    assert D.select_key_frames(alpha, mask, 2, step)[0].tolist() == [3, 2]
+    # an invalid slot's time is ignored: slot 2 (τ 6) masked, newest valid is slot 1 (τ 5)
+    mask = jnp.array([True, True, False, True])
+    alpha = jnp.array([0.25, 0.25, 0.9, 0.25])
+    assert D.select_key_frames(alpha, mask, 2, step)[0].tolist() == [1, 0]
+
 def _buffer_with_one_frame():
     buf = D.init_history(4, 2, 2)
     # frame τ = 2 at (−5, 0, 10), yaw 0; one grounding tuple: clock tower (2), blue (2),

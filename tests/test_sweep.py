@@ -144,8 +144,9 @@ def test_zero_weights_remove_exactly_their_terms(tiny):
 def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
     """The BC policy of each seed, trained inside the vmapped program with the shared
     (unbatched) detector, equals the trainer's own step run for that seed alone with the
-    main job's keys and that detector, and so does its evaluation. The detector is the one
-    the first seed's detect key trains."""
+    main job's keys and that detector; and the sweep's evaluation, vmapped over seeds,
+    equals the plain evaluation of that seed's parameters. The detector is the one the first
+    seed's detect key trains."""
     assert float(reference["detector_max_diff"]) <= 1e-6
     rec = _json(os.path.join(tiny, "variants", "bc.json"))
     for n, seed in enumerate(SEEDS):
@@ -155,16 +156,25 @@ def test_vmapped_seeds_equal_seeds_one_by_one(tiny, reference):
         assert leaves
         # Adam divides by √v: a float-rounding difference in a near-zero gradient (the two
         # programs reduce in other orders) moves that parameter by up to ~lr, so parameters
-        # agree to the update scale (lr 3e-3 at a tenth during warm-up, 2 steps), the loss
-        # curve and the evaluation exactly.
+        # agree to the update scale (lr 3e-3 at a tenth during warm-up, 2 steps).
         for k in leaves:
             np.testing.assert_allclose(reference["swept" + k[3:]], reference[k], rtol=1e-3,
                                        atol=2e-4)
-        one = json.loads(str(reference[f"eval_bc_{n}"]))
-        got = rec["eval"][str(seed)]["val_unseen"]
-        for k in ("sr", "osr", "spl"):
-            assert got[k] == pytest.approx(one[k], abs=1e-6)
-        assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
+        _same_summary(rec["eval"][str(seed)]["val_unseen"],
+                      json.loads(str(reference[f"eval_bc_{n}"])))
+
+
+def _same_summary(got: dict, want: dict) -> None:
+    """Two evaluations of the same parameters, batched differently: every greedy action the
+    same (the rollouts' positions agree to float rounding), so every rate exactly and the
+    means to the summaries' 3-decimal rounding. Before key frames broke α's near-ties by
+    recency (models/dta.py) the near-uniform α of a 2-step policy let rounding pick them, and
+    on a Zen 4 CPU the mean NE differed by 0.07 and 0.55 m."""
+    assert got["episodes"] == want["episodes"] == EPISODES
+    for k in ("sr", "osr", "spl", "spl_clipped", "sdtw"):
+        assert got[k] == pytest.approx(want[k], abs=1e-6), k
+    for k in ("ne", "ndtw", "steps", "collisions"):
+        assert got[k] == pytest.approx(want[k], abs=2e-3), k
 
 
 def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
@@ -183,11 +193,8 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
     assert clean["per_seed"] == swept
     # the trainer's plain evaluation, one seed at a time
     for n, seed in enumerate(SEEDS):
-        one = json.loads(str(reference[f"eval_composite_{n}"]))
-        got = clean["per_seed"][str(seed)]["val_unseen"]
-        for k in ("sr", "osr", "spl"):
-            assert got[k] == pytest.approx(one[k], abs=1e-6)
-        assert got["ne"] == pytest.approx(one["ne"], abs=1e-2)
+        _same_summary(clean["per_seed"][str(seed)]["val_unseen"],
+                      json.loads(str(reference[f"eval_composite_{n}"])))
 
 
 def test_resume_recomputes_nothing(runs, tiny):

@@ -3,8 +3,8 @@
 * α_{t,τ} = softmax_τ((W_q^hist ē)ᵀ W_h h_τ / √d_h) over the valid history B_t;
 * h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: ``history_agg="mean"``, the
   uniform mean instead of α, or ``"none"``, no history term);
-* I_t = TopK(α, min(K_r, |B_t|)); the cached grounding tuples Z_τ of those frames are
-  serialised by ``build_prompt`` (its own structured vocabulary below) and
+* I_t = TopK(α, min(K_r, |B_t|)), near-ties going to the newer frame; the cached grounding
+  tuples Z_τ of those frames are serialised by ``build_prompt`` (its own structured vocabulary below) and
   m_t = LMEnc(p^rag): a small transformer over the prompt tokens, pooled and projected to
   d_h (``encoders.TextEncoder`` with ``out_dim=d_h``, module name ``lmenc``).
 
@@ -127,9 +127,24 @@ def relevance_weights(query: jax.Array, keys: jax.Array, mask: jax.Array) -> jax
     return masked_softmax(logits, mask)
 
 
-def select_key_frames(alpha: jax.Array, mask: jax.Array, k: int = 2):
-    """TopK(α, min(k, |B|)): idx [k] int32 (descending α), valid [k] (slot < |B|)."""
+# α differences this small are ties: the newer frame wins. Float32 rounding moves a softmax
+# weight by ~1e-8 (seen: 0.25 ± 3e-8 over four near-uniform frames), so without the bonus a
+# near-uniform α picked its key frames by rounding, and the same policy chose other frames
+# (other ages in the prompt) when the evaluation was batched differently (tests/test_sweep.py).
+# ε·H ≤ 3.2e-5 at H = 32: far below any α difference the relevance scores mean.
+RECENCY_EPS = 2.0 ** -20
+
+
+def select_key_frames(alpha: jax.Array, mask: jax.Array, k: int = 2, step=None):
+    """TopK(α, min(k, |B|)): idx [k] int32 (descending α), valid [k] (slot < |B|).
+
+    ``step`` [H] int32, the frame times τ of the slots: α within about ``RECENCY_EPS`` of
+    each other count as tied and the more recent frame ranks first (score α + ε·(τ − max τ)),
+    so rounding noise cannot pick the frames. None: ties go to the lower slot."""
     score = jnp.where(mask, alpha.astype(jnp.float32), -jnp.inf)
+    if step is not None:
+        newest = jnp.max(jnp.where(mask, step, jnp.iinfo(jnp.int32).min))
+        score = score + RECENCY_EPS * jnp.where(mask, step - newest, 0).astype(jnp.float32)
     _, idx = jax.lax.top_k(score, k)
     valid = jnp.arange(k) < jnp.sum(mask)
     return jnp.where(valid, idx, 0).astype(jnp.int32), valid
@@ -224,7 +239,7 @@ class DTAModule(nn.Module):
         summary = w.astype(dt) @ buf.h.astype(dt)  # Σ_τ w_τ h_τ; W_v is linear (no bias)
         hist = nn.Dense(self.d_h, use_bias=False, dtype=dt, name="w_v")(summary)
         h_tilde = nn.LayerNorm(dtype=dt, name="ln")(h_t.astype(dt) + hist)
-        idx, valid = select_key_frames(alpha, buf.valid, self.key_frames)
+        idx, valid = select_key_frames(alpha, buf.valid, self.key_frames, buf.step)
         prompt = build_prompt(buf, idx, valid, pose, t, self.d_sens, self.prompt_len)
         if self.sparse_grounding or self.is_initializing():
             lmenc = TextEncoder(VOCAB_SIZE, self.lm_dim, self.num_heads, self.lm_layers,

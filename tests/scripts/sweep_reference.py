@@ -6,8 +6,11 @@ sweep's frozen detector (learned perception).
 
 Writes, per seed n: ``bc_loss_<n>`` [steps]; the leaves of that seed's BC parameters as
 trained alone (``one_<n>_<i>``) and as the sweep stored them (``swept_<n>_<i>``); the
-val_unseen summaries of the alone-trained BC policy (``eval_bc_<n>``) and of the sweep's
-``composite`` policy (``eval_composite_<n>``) by the plain, unvmapped evaluation, as JSON.
+val_unseen summaries of the sweep's ``bc`` and ``composite`` policies of that seed
+(``eval_bc_<n>``, ``eval_composite_<n>``) by the plain, unvmapped evaluation, as JSON. The
+evaluation takes the sweep's parameters, not the alone-trained ones: those agree only to
+the update scale (~2e-4), and a policy after 2 BC steps has greedy margins as small as 3e-4,
+so a rerun on another CPU could flip an action for a reason that is not the vmap's.
 And ``detector_max_diff``: the largest difference between the sweep's ``detect/`` and a
 detector trained again here from the first seed's detect key (the main job's key).
 tests/scripts/sweep_runs.py calls :func:`main` in the process that ran the sweep, so both
@@ -63,7 +66,7 @@ def main(run_dir: str, out: str, cache: str) -> None:
                                        jax.tree.leaves(P.take(swept_bc, n)))):
             res[f"one_{n}_{i}"], res[f"swept_{n}_{i}"] = np.asarray(a), np.asarray(b)
         key = jax.random.fold_in(k_eval, splits.SPLITS.index("val_unseen"))
-        for name, params in (("bc", state.params), ("composite", P.take(swept_comp, n))):
+        for name, params in (("bc", P.take(swept_bc, n)), ("composite", P.take(swept_comp, n))):
             per = jax.device_get(trainer.evaluate(params, episodes, key, None, det))
             res[f"eval_{name}_{n}"] = np.asarray(json.dumps(summarize(per)))
     np.savez(out, **res)
