@@ -81,7 +81,8 @@ def main(argv=None) -> int:
            "per_env_step": rec}
     for which in a.only.split(","):
         sec = cfg.bc if which == "bc" else cfg.grpo
-        t = sec.horizon or cfg.env.max_steps
+        # a BC step rolls out its horizon, or one chunk of the streamed episodes
+        t = (cfg.bc.chunk if which == "bc" else 0) or sec.horizon or cfg.env.max_steps
         b = cfg.bc.batch if which == "bc" else cfg.grpo.episodes_per_iter * cfg.grpo.group_size
         res[which] = dict(analyse(trainer, which), horizon=t, batch=b,
                           recorded=t * b * (rec["carry"] + rec["obs"]))

@@ -439,11 +439,27 @@ class BCConfig:
     # from the previous step's (every turn onset and every STOP) weighs this much in the
     # loss. 1.0 is the paper's plain L_BC; rl/bc.py, inflection_weights.
     inflection_weight: float = 1.0
+    # Streamed BC: 0 samples ``batch`` fresh episodes every step and rolls them out for the
+    # horizon, so the steps after an expert's STOP are padding (a third of them at the
+    # quick preset's horizon 40). ``chunk`` > 0 keeps ``batch`` episodes running across
+    # steps instead: each step rolls every slot on for ``chunk`` actions, trains on them
+    # through the stored carries, and gives a slot whose episode ended a fresh one; an
+    # episode runs to its expert's STOP (or env.max_steps), never cut at a horizon. Needs
+    # replay "stored" and horizon 0 (rl/bc_step.py).
+    chunk: int = 0
 
     def __post_init__(self):
         _one_of(self.replay, GRPO_REPLAYS, "BCConfig.replay")
         _at_least(self, "steps batch", 1)
-        _at_least(self, "horizon schedule_steps", 0)
+        _at_least(self, "horizon schedule_steps chunk", 0)
+        if self.chunk > 0:
+            _require(self.replay == "stored", "BCConfig.replay",
+                     f"'stored' with chunk={self.chunk} (streamed episodes start mid-history: "
+                     "the recurrent replay from the first frame has no first frame)",
+                     self.replay)
+            _require(self.horizon == 0, "BCConfig.horizon",
+                     f"0 with chunk={self.chunk} (a streamed episode runs until the expert "
+                     "stops)", self.horizon)
         _at_least(self, "inflection_weight", 1.0)
         _positive(self, "lr")
         _in_range(self, "dagger_beta", 0.0, 1.0)

@@ -1,22 +1,48 @@
 """Stage 1 as one pure step: expert rollout, teacher-forced loss, one guarded update.
 
-``make_bc_step(config, env, policy, reset_batch) -> bc_step(state, key) -> (state,
-metrics)``. Static: every shape, count and switch of ``config.bc`` and ``config.env``
-(batch, horizon, replay, ``dagger_beta``) and the learning-rate schedule; traced: the
-state and the key, so ``jax.vmap`` over keys runs several seeds as one program.
+``make_bc_step(config, env_for, policy) -> (bc_step(state, key) -> (state, metrics),
+make_stream(state, key) -> state)``. Static: every shape, count and switch of
+``config.bc`` and ``config.env`` (batch, horizon or chunk, replay, ``dagger_beta``) and the
+learning-rate schedule; traced: the state and the key, so ``jax.vmap`` over keys runs
+several seeds as one program.
+
+Two ways to feed the expert's episodes (``BCConfig.chunk``):
+
+* per step (chunk 0): ``batch`` fresh episodes, rolled out for the horizon T; the steps
+  after an expert's STOP are masked padding, and an episode longer than T is cut;
+* streamed (chunk C > 0): ``batch`` episodes stay in the state (:class:`BCStream`) and
+  every step rolls them on for C actions, as PureJaxRL keeps its env state across
+  updates. The policy's carry goes on with them, so the stored-carry loss sees each step
+  with the history it had; a slot whose episode ended gets a fresh episode (and fresh
+  carries) for the next step. Every episode is trained to its STOP, the only padding is
+  the rest of the chunk an episode ends in, and the updates come T / C times as often for
+  the same env steps. The carries entering a chunk were recorded under the parameters of
+  one update earlier (the rest of the chunk under the current ones): the stored-carry
+  approximation of ``bc.stored_logits``, one update staler at the chunk's first step.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from s2d_jax.configs import BCConfig, TrainConfig
 from s2d_jax.rl import batch_env, bc, rollout
 from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
+
+
+@struct.dataclass
+class BCStream:
+    """The streamed BC batch between steps (B = ``bc.batch``)."""
+
+    env_state: Any  # batched env state [B] the next chunk starts from
+    policy_carry: Any  # PolicyCarry [B] of π_θ before that chunk's first step
+    expert_carry: Any  # ExpertCarry [B]
+    valid: jnp.ndarray  # [B] bool: the slot's episode has a valid route (else masked)
 
 
 def bc_optimizer(b_cfg: BCConfig):
@@ -25,33 +51,64 @@ def bc_optimizer(b_cfg: BCConfig):
     return make_optimizer(b_cfg.lr, b_cfg.schedule_steps or b_cfg.steps, 1.0)
 
 
-def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> Callable:
-    """The BC step for ``config`` (module docstring); ``env_for(state.perception) -> (env,
-    reset_batch)`` from :func:`s2d_jax.rl.perception.make_env_for` (the env the policy
-    acts in, learned perception or not)."""
+def _select(pick: jnp.ndarray, new, old):
+    """Per slot ``pick [B]``: the leaves of ``new`` where True, of ``old`` elsewhere."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(pick.reshape(pick.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callable, Callable]:
+    """``(bc_step, make_stream)`` for ``config`` (module docstring); ``env_for(
+    state.perception) -> (env, reset_batch)`` from :func:`s2d_jax.rl.perception.make_env_for`
+    (the env the policy acts in, learned perception or not). ``make_stream(state, key)``
+    gives a streamed run's state its first episodes (the identity with chunk 0)."""
     env_cfg, b_cfg = config.env, config.bc
-    horizon = b_cfg.horizon or env_cfg.max_steps
+    streamed = b_cfg.chunk > 0
+    horizon = b_cfg.chunk if streamed else (b_cfg.horizon or env_cfg.max_steps)
     optimizer = bc_optimizer(b_cfg)
     stored = b_cfg.replay == "stored"
 
-    def bc_step(state: TrainState, key) -> tuple[TrainState, dict]:
-        """Sample ``bc.batch`` training episodes, roll the expert out for the BC horizon T,
-        teacher-force the policy on the recorded observations [T, B] (paper Eq. L_BC), one
-        optimiser update. Metrics: ``bc/loss``, ``bc/accuracy``, ``bc/steps``,
-        ``train/grad_norm``, ``train/skipped``, all []."""
-        key_ep, key_reset, key_roll = jax.random.split(key, 3)
-        env, reset_batch = env_for(state.perception)
-        episodes, valid = batch_env.sample_train(key_ep, b_cfg.batch, env_cfg)
-        state0 = reset_batch(key_reset, episodes)
+    def agent_for(params):
         if b_cfg.dagger_beta > 0.0 or stored:
             # The policy runs beside the expert: its own actions for DAgger mixing, its
             # carry before every step for the stored replay.
-            agent = rollout.policy_agent(policy, state.params, "sample",
-                                         expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta,
-                                         record_carry=stored)
+            return rollout.policy_agent(policy, params, "sample",
+                                        expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta,
+                                        record_carry=stored)
+        return rollout.expert_agent(env_cfg.preset)
+
+    def fresh(params, env_pair, key_ep, key_reset):
+        """``batch`` new training episodes: (env state, (policy carry, expert carry), valid)."""
+        episodes, valid = batch_env.sample_train(key_ep, b_cfg.batch, env_cfg)
+        state0 = env_pair[1](key_reset, episodes)
+        return state0, agent_for(params).init(state0), valid
+
+    def make_stream(state: TrainState, key) -> TrainState:
+        if not streamed:
+            return state
+        env0, (pc, ec), valid = fresh(state.params, env_for(state.perception),
+                                      *jax.random.split(key))
+        return state.replace(stream=BCStream(env0, pc, ec, valid))
+
+    def bc_step(state: TrainState, key) -> tuple[TrainState, dict]:
+        """Roll the expert out for T steps (``bc.horizon`` fresh episodes, or ``bc.chunk``
+        steps of the streamed ones), teacher-force the policy on the recorded observations
+        [T, B] (paper Eq. L_BC), one optimiser update. Metrics: ``bc/loss``,
+        ``bc/accuracy``, ``bc/steps`` (live steps trained on), ``bc/episodes`` (episodes
+        that ended in the rollout), ``train/grad_norm``, ``train/skipped``, all []."""
+        key_ep, key_reset, key_roll = jax.random.split(key, 3)
+        env_pair = env_for(state.perception)
+        env = env_pair[0]
+        agent = agent_for(state.params)
+        if streamed:
+            s = state.stream
+            roll, carry_end = rollout.unroll(env, agent, s.env_state, key_roll, horizon,
+                                             agent_carry0=(s.policy_carry, s.expert_carry),
+                                             return_carry=True)
+            valid = s.valid
         else:
-            agent = rollout.expert_agent(env_cfg.preset)
-        roll = rollout.unroll(env, agent, state0, key_roll, horizon)
+            state0, _, valid = fresh(state.params, env_pair, key_ep, key_reset)
+            roll = rollout.unroll(env, agent, state0, key_roll, horizon)
         tr = jax.lax.stop_gradient(roll.transitions)
         mask = tr.mask & valid[None, :]  # an episode without a valid route teaches nothing
         carries = tr.aux["carry"] if stored else None
@@ -60,10 +117,21 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> Callable:
             lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view,
                                  config.bc.inflection_weight),
             has_aux=True)(state.params)
+        ended = roll.final_state.done > 0.5  # [B]
         state, _ = guarded_update(optimizer, state, loss, grads)
+        if streamed:
+            # Ended slots restart with fresh episodes; their carries start from the updated
+            # parameters (the instruction encoding is recomputed in the loss anyway).
+            env0, carry0, valid0 = fresh(state.params, env_pair, key_ep, key_reset)
+            pick = lambda new, old: _select(ended, new, old)
+            state = state.replace(stream=BCStream(
+                env_state=pick(env0, roll.final_state),
+                policy_carry=pick(carry0[0], jax.lax.stop_gradient(carry_end[0])),
+                expert_carry=pick(carry0[1], carry_end[1]), valid=pick(valid0, valid)))
         state = state.replace(step=state.step + 1)
-        m = dict(m, **{"train/grad_norm": optax.tree.norm(grads),
+        m = dict(m, **{"bc/episodes": jnp.sum(ended & valid).astype(jnp.float32),
+                       "train/grad_norm": optax.tree.norm(grads),
                        "train/skipped": state.skipped.astype(jnp.float32)})
         return state, m
 
-    return bc_step
+    return bc_step, make_stream

@@ -88,16 +88,21 @@ def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
 
 
 def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
-           step_hook: Callable | None = None, hook_carry0: Any = None) -> Rollout:
+           step_hook: Callable | None = None, hook_carry0: Any = None,
+           agent_carry0: Any = None, return_carry: bool = False):
     """Drive ``agent`` in the batched ``env`` for ``num_steps`` steps (one ``lax.scan``).
 
     ``step_hook(hook_carry, state, act, next_state) -> (hook_carry, extras)``
     runs after each env step (the composite reward lives there).
+    ``agent_carry0``: continue from this agent carry instead of ``agent.init(state0)`` (a
+    rollout that goes on where an earlier one stopped: streamed BC, rl/bc_step.py); with
+    ``return_carry`` the result is ``(Rollout, agent carry after the last step)``.
     """
     body = make_body(env, agent, step_hook)
-    carry = (agent.init(state0), hook_carry0, state0)
-    carry, trs = jax.lax.scan(body, carry, jax.random.split(key, num_steps))
-    return finish(state0, carry, trs)
+    init = agent.init(state0) if agent_carry0 is None else agent_carry0
+    carry, trs = jax.lax.scan(body, (init, hook_carry0, state0), jax.random.split(key, num_steps))
+    roll = finish(state0, carry, trs)
+    return (roll, carry[0]) if return_carry else roll
 
 
 def finish(state0, carry, trs) -> Rollout:

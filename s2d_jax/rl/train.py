@@ -3,7 +3,8 @@
 ``make_train(config, mesh=None)`` builds the env and the policy and assembles the
 builders' pure functions into a :class:`Trainer`:
 
-* ``bc_step(state, key) -> (state, metrics)`` (:mod:`s2d_jax.rl.bc_step`);
+* ``bc_step(state, key) -> (state, metrics)`` (:mod:`s2d_jax.rl.bc_step`; with
+  ``bc.chunk`` > 0 the state carries the streamed episodes, which ``bc_init`` starts);
 * ``grpo_step(state, key, knobs) -> (state, metrics)`` (:mod:`s2d_jax.rl.grpo_step`): one
   ``jax.jit`` program from the group rollout to the last minibatch update; ``knobs``
   (:class:`~s2d_jax.rl.grpo_step.GRPOKnobs`: reward weights, ε_c, β) are traced, and
@@ -111,16 +112,24 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         obs = jax.tree.map(lambda x: x[0], state.obs)
         return policy.init(key_pol, obs)
 
+    bc_step, make_stream = make_bc_step(config, env_for, policy)
+    # Streamed BC's first episodes (bc.chunk > 0): a key of its own, apart from the steps'
+    # fold_in(key, i); one small program (env reset and the policy's initial carry).
+    make_stream = jit("bc_stream", make_stream)
+
     def bc_init(params, key, perception=None):
         # Fresh buffers: the step donates its state, and callers keep using ``params``.
         copy = lambda t: jax.tree.map(jnp.copy, t)
-        return new_train_state(copy(params), bc_opt, key, perception=copy(perception),
-                               mesh=mesh)
+        state = new_train_state(copy(params), bc_opt, key, perception=copy(perception),
+                                mesh=mesh)
+        if config.bc.chunk > 0:
+            state = make_stream(state, jax.random.split(key)[1])
+        return state
 
     return Trainer(
         config=config, env=env, policy=policy, init_params=jit("init_params", init_params),
         bc_init=bc_init,
-        bc_step=jit("bc_step", make_bc_step(config, env_for, policy), donate_argnums=0),
+        bc_step=jit("bc_step", bc_step, donate_argnums=0),
         grpo_init=grpo.init, grpo_step=jit("grpo_step", grpo.step, donate_argnums=0),
         grpo_collect=grpo.collect, grpo_collect_loop=grpo.collect_loop,
         grpo_update=jit("grpo_update", grpo.update), grpo_knobs=grpo_knobs(config),

@@ -28,6 +28,9 @@ class TrainState:
     step: jnp.ndarray  # [] int32 updates attempted
     skipped: jnp.ndarray  # [] int32 updates skipped for non-finite loss/gradient
     rng: jnp.ndarray  # PRNG key carried across steps (checkpointed)
+    # Streamed BC (BCConfig.chunk > 0): the envs and carries that go on into the next step
+    # (rl/bc_step.py, BCStream); None otherwise, and the state has the same leaves as before.
+    stream: Any = None
 
 
 def lr_schedule(lr: float, total_steps: int) -> optax.Schedule:
@@ -46,7 +49,7 @@ def make_optimizer(lr: float, total_steps: int, max_grad_norm: float):
 
 
 def new_train_state(params, optimizer, key, ref_params=None, clip_params=None,
-                    perception=None, mesh: Mesh | None = None) -> TrainState:
+                    perception=None, mesh: Mesh | None = None, stream=None) -> TrainState:
     """A state at update 0 for ``params`` (taken as they are: copy what the caller keeps,
     since the steps donate their state).
 
@@ -56,7 +59,7 @@ def new_train_state(params, optimizer, key, ref_params=None, clip_params=None,
     state = TrainState(params=params, opt_state=optimizer.init(params),
                        ref_params=ref_params, clip_params=clip_params, perception=perception,
                        step=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32),
-                       rng=jnp.copy(key))
+                       rng=jnp.copy(key), stream=stream)
     if mesh is not None:
         state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
     return state

@@ -39,7 +39,7 @@ STAGE_INDEX = {"clip": 0, "init": 1, "bc": 2, "grpo": 3, "eval": 4, "detect": 5}
 # vmap axes of a member-batched TrainState: the member axis 0 everywhere except the frozen
 # encoders every member shares (one unbatched copy; module docstring).
 STATE_AXES = TrainState(params=0, opt_state=0, ref_params=0, clip_params=None,
-                        perception=None, step=0, skipped=0, rng=0)
+                        perception=None, step=0, skipped=0, rng=0, stream=0)
 
 
 def seed_keys(seeds: Sequence[int], stage: str) -> jnp.ndarray:

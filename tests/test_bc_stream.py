@@ -1,0 +1,104 @@
+"""Streamed BC (``bc.chunk`` > 0, rl/bc_step.py): episodes go on across steps, each is
+trained to its STOP, ended slots restart, and the state checkpoints with its episodes.
+
+The smoke preset with oracle perception (no detector to compile), 16 slots, chunks of 12
+actions (its expert episodes take 8-25); the expectations come from one uninterrupted expert rollout of the same starts.
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from s2d_jax.configs import BCConfig, apply_overrides, preset
+from s2d_jax.rl import rollout
+from s2d_jax.rl.checkpoint import Checkpointer
+from s2d_jax.rl.train import make_train
+
+CHUNK = 12
+CFG = apply_overrides(preset("smoke"), {"perception": "oracle", "bc.chunk": CHUNK,
+                                        "bc.horizon": 0, "bc.replay": "stored",
+                                        "bc.batch": 16})
+
+
+@pytest.fixture(scope="module")
+def streamed():
+    """(trainer, state after bc_init, [(state, metrics)] of 3 steps, one-shot expert roll)."""
+    trainer = make_train(CFG)
+    params = trainer.init_params(jax.random.PRNGKey(0))
+    state0 = trainer.bc_init(params, jax.random.PRNGKey(1))
+    start = jax.tree.map(np.asarray, state0)  # the steps donate their input
+    # The same starts flown by the expert in one rollout of the whole env horizon.
+    env, _ = trainer.env_for(None)
+    whole = rollout.unroll(env, rollout.expert_agent(CFG.env.preset), state0.stream.env_state,
+                           jax.random.PRNGKey(5), CFG.env.max_steps)
+    whole = jax.device_get(whole)
+    steps, state = [], state0
+    for i in range(3):
+        state, m = trainer.bc_step(state, jax.random.fold_in(jax.random.PRNGKey(2), i))
+        steps.append((jax.tree.map(np.asarray, state), jax.device_get(m)))
+    return trainer, start, steps, whole
+
+
+def test_streamed_episodes_go_on_and_restart(streamed):
+    trainer, start, steps, whole = streamed
+    lengths = np.asarray(whole.num_steps)  # [B] actions the expert takes, STOP included
+    assert trainer.traces["bc_step"] == 1 and trainer.traces["bc_stream"] == 1
+    assert np.all(np.asarray(start.stream.env_state.info.step) == 0)
+    # Both kinds of slot must occur for the test to mean anything.
+    long, short = lengths > CHUNK, lengths <= CHUNK
+    assert long.any() and (lengths > 2 * CHUNK).any(), lengths
+    assert short.any(), lengths
+    s1, m1 = steps[0]
+    # Step 1 trains on min(12, L_b) live actions of every slot and ends the short ones.
+    assert m1["bc/steps"] == np.minimum(lengths, CHUNK).sum()
+    assert m1["bc/episodes"] == short.sum()
+    env1 = s1.stream.env_state.info
+    # A long slot is where the one-shot expert was after 12 actions, carry and env alike ...
+    np.testing.assert_allclose(np.asarray(env1.pose)[long],
+                               np.asarray(whole.transitions.pose)[CHUNK - 1][long], atol=1e-4)
+    assert np.all(np.asarray(env1.step)[long] == CHUNK)
+    assert np.all(np.asarray(s1.stream.policy_carry.t)[long] == CHUNK)
+    # ... and an ended slot holds a fresh episode at its first step, with a fresh carry.
+    assert np.all(np.asarray(env1.step)[short] == 0)
+    assert np.all(np.asarray(s1.stream.policy_carry.t)[short] == 0)
+    assert np.all(np.asarray(s1.stream.policy_carry.hist.valid)[short] == 0)
+    goal0, goal1 = np.asarray(start.stream.env_state.info.episode.goal), np.asarray(
+        env1.episode.goal)
+    assert not np.allclose(goal1[short], goal0[short])  # another episode
+    np.testing.assert_array_equal(goal1[long], goal0[long])
+    # Step 2: a slot longer than 24 actions is still on the one-shot path after 24.
+    s2, m2 = steps[1]
+    longer = lengths > 2 * CHUNK
+    np.testing.assert_allclose(np.asarray(s2.stream.env_state.info.pose)[longer],
+                               np.asarray(whole.transitions.pose)[2 * CHUNK - 1][longer],
+                               atol=1e-4)
+    # the long slots' second chunk: min(12, L_b − 12) live actions each (+ the new episodes')
+    assert m2["bc/steps"] >= np.clip(lengths[long] - CHUNK, 0, CHUNK).sum()
+    assert all(np.isfinite(m["bc/loss"]) and m["train/skipped"] == 0 for _, m in steps)
+
+
+def test_streamed_state_checkpoints_with_its_episodes(streamed, tmp_path):
+    trainer, start, steps, _ = streamed
+    state = steps[-1][0]
+    ckpt = Checkpointer(str(tmp_path / "bc"), {"config": "test"})
+    ckpt.save(3, state)
+    ckpt.close()
+    like = trainer.bc_init(trainer.init_params(jax.random.PRNGKey(7)), jax.random.PRNGKey(8))
+    back, _ = Checkpointer(str(tmp_path / "bc"), {"config": "test"}).restore(like)
+    for a, b in zip(jax.tree.leaves(state.stream), jax.tree.leaves(back.stream)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert len(jax.tree.leaves(back.stream)) > 10
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"replay": "recurrent"}, "BCConfig.replay"),
+    ({"horizon": 24}, "BCConfig.horizon"),
+    ({"chunk": -1}, "BCConfig.chunk"),
+])
+def test_streamed_bc_needs_stored_replay_and_no_horizon(change, field):
+    base = dict(chunk=CHUNK, horizon=0, replay="stored")
+    with pytest.raises(ValueError, match=field):
+        BCConfig(**dict(base, **change))
+    assert dataclasses.replace(BCConfig(), **base).chunk == CHUNK
