@@ -622,16 +622,20 @@ _PRESETS: dict[str, TrainConfig] = {
     # development machine; with the detector in every env step it costs about 1.9x on the
     # slow Xeon (batch 8 / 16 / 32: 1.0 / 2.0 / 4.8 s a step), so a step costs about the
     # same per episode at 8 and 16 and more at 32 (docs/RESULTS.md, "Where BC's time goes").
-    # With the detect stage (learned perception, about 1 min here) BC runs 500 steps
-    # (8,000 expert episodes) and GRPO 16 iterations, to stay within 10 minutes.
+    # BC streams 16 episodes in chunks of 20 actions (bc.chunk): no padding after the
+    # expert's STOP and no route cut at a horizon; on a 2-core Zen 4 a step took 0.40-0.48 s
+    # against 0.87-1.00 s for 16 fresh episodes over a 40-step horizon, so 700 streamed
+    # steps (1.4x the updates) cost about 70 % of the earlier 500, and the time saved trains
+    # the detector 1,200 steps instead of 300 (held-out AP@0.5 0.12 at 300 steps, 0.33 at
+    # 1,500; docs/RESULTS.md). GRPO runs 16 iterations.
     "quick": TrainConfig(
         clip=ClipConfig(steps=150, batch=64),
-        detect=DetectConfig(steps=300, batch=32, episodes=64),  # episodes = eval.episodes
-        bc=BCConfig(steps=500, batch=16, lr=3e-3, horizon=40, replay="stored"),
+        detect=DetectConfig(steps=1200, batch=32, episodes=64),  # episodes = eval.episodes
+        bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored"),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40, eval_every=4),
         eval=EvalConfig(episodes=64),
-        log_every=25, eval_every=125, checkpoint_every=125,
+        log_every=25, eval_every=175, checkpoint_every=175,
     ),
     # One GPU (earlier code with the oracle's labels: H200 5 min 24 s with background
     # compilation, H100 8 min 42 s before it; not yet timed with learned perception; see
