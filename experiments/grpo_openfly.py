@@ -35,9 +35,14 @@ def preset_help(default: str = "quick") -> str:
     for name in PRESET_NAMES:
         c = preset(name)
         cam, g = c.env.camera, c.grpo
+        bc = (f"BC {c.bc.steps} x {c.bc.batch} expert episodes" if not c.bc.chunk else
+              f"BC {c.bc.steps} steps of {c.bc.batch} streamed expert episodes "
+              f"({c.bc.chunk} actions a step)")
+        det = (f"detect {c.detect.steps} x {c.detect.batch} views, "
+               if c.perception == "learned" else "")
         text = (f"{'(default) ' if name == default else ''}{cam.width}x{cam.height} RGB-D, "
                 f"d_h={c.model.d_h}, H={c.model.history}; CLIP {c.clip.steps} x "
-                f"{c.clip.batch} views, BC {c.bc.steps} x {c.bc.batch} expert episodes, GRPO "
+                f"{c.clip.batch} views, {det}{bc}, GRPO "
                 f"{g.iterations} x ({g.episodes_per_iter} episodes x {g.group_size} "
                 f"trajectories); {c.eval.episodes} eval episodes a split. Sized for "
                 f"{SIZED_FOR.get(name, 'no stated machine')}.")
