@@ -15,9 +15,9 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; measured 11-15 minutes on a "
-                       "2-core EPYC, seeds 0-1, val_unseen SR 9.4-15.6 %, and 26-30 minutes "
-                       "on a 3.2x slower Xeon, seeds 0-2, 7.8-12.5 %; docs/RESULTS.md)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; measured 8 min 47 s to 15 min 12 s "
+                       "on a 2-core EPYC whose speed varied 1.7x, seeds 0-2, val_unseen SR "
+                       "12.5-26.6 %; docs/RESULTS.md)",
              "full": "one GPU (not yet timed with learned perception; with earlier code "
                      "and the oracle's labels 5 min 24 s on an H200, 8 min 42 s on an "
                      "H100 before background compilation)",
