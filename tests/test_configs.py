@@ -189,10 +189,12 @@ def test_the_valid_values_pass():
     """The boundary values each rule admits are accepted (the rules are not too strict)."""
     cfg = apply_overrides(preset("quick"), {
         "grpo.group_size": 2, "grpo.gamma": 1.0, "grpo.beta": 0.0, "bc.dagger_beta": 1.0,
-        "bc.horizon": 100, "env.scene.empty_lot_frac": 0.0, "reward.rho_v": 1.0,
-        "reward.lam_s": 0.0, "eval.splits": "train", "model.key_frames": 8,
-        "model.prompt_len": 2 + 8 * (6 + 3 * 4)})
+        "bc.horizon": 100, "bc.chunk": 0, "env.scene.empty_lot_frac": 0.0,
+        "reward.rho_v": 1.0, "reward.lam_s": 0.0, "eval.splits": "train",
+        "model.key_frames": 8, "model.prompt_len": 2 + 8 * (6 + 3 * 4)})
     assert cfg.grpo.group_size == 2 and cfg.eval.splits == ("train",)
+    # the smallest streamed chunk (the quick preset streams BC: horizon 0, stored replay)
+    assert apply_overrides(preset("quick"), {"bc.chunk": 1}).bc.chunk == 1
 
 
 def test_the_main_job_rejects_bad_values_before_any_work(tmp_path, capsys):
