@@ -150,7 +150,10 @@ BAD_VALUES = [
     ("bc.dagger_beta", 1.5, "BCConfig.dagger_beta"),
     ("bc.inflection_weight", 0.5, "BCConfig.inflection_weight"),
     ("bc.horizon", -1, "BCConfig.horizon"),
-    ("bc.horizon", 500, "bc.horizon"),
+    ("bc.horizon", 500, "bc.horizon"),  # > env.max_steps (with bc.chunk=0, see below)
+    ("bc.horizon", 40, "BCConfig.horizon"),  # the quick preset streams: horizon must be 0
+    ("bc.replay", "recurrent", "BCConfig.replay"),  # streamed BC needs stored carries
+    ("bc.chunk", -1, "BCConfig.chunk"),
     ("grpo.iterations", 0, "GRPOConfig.iterations"),
     ("grpo.episodes_per_iter", 0, "GRPOConfig.episodes_per_iter"),
     ("grpo.group_size", 0, "GRPOConfig.group_size"),
@@ -179,8 +182,11 @@ BAD_VALUES = [
 
 @pytest.mark.parametrize("key, value, where", BAD_VALUES)
 def test_every_ranged_field_is_checked_when_set(key, value, where):
+    # bc.horizon's own range is checked on fresh-batch BC (chunk 0): with the quick preset's
+    # streamed BC any non-zero horizon is refused first (the rows above say so).
+    base = {"bc.chunk": 0} if (key, value) == ("bc.horizon", 500) else {}
     with pytest.raises(ValueError) as err:
-        apply_overrides(preset("quick"), {key: value})
+        apply_overrides(preset("quick"), {**base, key: value})
     msg = str(err.value)
     assert where in msg and key in msg, msg
 
