@@ -8,11 +8,12 @@ actions (its expert episodes take 8-25); the expectations come from one uninterr
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from s2d_jax.configs import BCConfig, apply_overrides, preset
-from s2d_jax.rl import rollout
+from s2d_jax.rl import batch_env, rollout
 from s2d_jax.rl.checkpoint import Checkpointer
 from s2d_jax.rl.train import make_train
 
@@ -102,3 +103,14 @@ def test_streamed_bc_needs_stored_replay_and_no_horizon(change, field):
     with pytest.raises(ValueError, match=field):
         BCConfig(**dict(base, **change))
     assert dataclasses.replace(BCConfig(), **base).chunk == CHUNK
+
+
+def test_select_slots_takes_new_leaves_where_picked():
+    """A restart replaces ended slots only, whatever each leaf's trailing shape."""
+    pick = jnp.array([True, False, True])
+    new = {"pose": jnp.array([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]), "t": jnp.array([0, 0, 0])}
+    old = {"pose": jnp.array([[7.0, 7.0], [8.0, 8.0], [9.0, 9.0]]), "t": jnp.array([5, 6, 7])}
+    out = batch_env.select_slots(pick, new, old)
+    # Slots 0 and 2 come from `new`, slot 1 from `old`:
+    np.testing.assert_array_equal(out["pose"], [[1.0, 1.0], [8.0, 8.0], [3.0, 3.0]])
+    np.testing.assert_array_equal(out["t"], [0, 6, 0])

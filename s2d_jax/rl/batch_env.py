@@ -28,6 +28,16 @@ def make_shard(mesh: Mesh | None) -> Callable:
     return lambda tree: jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
 
 
+def select_slots(pick: jnp.ndarray, new, old):
+    """Per slot ``pick [B]`` (bool): the leaves of ``new`` where True, of ``old`` elsewhere.
+
+    ``new`` and ``old`` are trees of the same structure whose leaves lead with the batch
+    axis B (a restarted episode's state over an ended one's; a live step's reward state
+    over a finished one's)."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(pick.reshape(pick.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
 def make_reset_batch(env, shard: Callable) -> Callable:
     """``reset_batch(key, episodes [B], noise=None) -> env state [B]`` (sharded).
 

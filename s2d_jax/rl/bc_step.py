@@ -51,12 +51,6 @@ def bc_optimizer(b_cfg: BCConfig):
     return make_optimizer(b_cfg.lr, b_cfg.schedule_steps or b_cfg.steps, 1.0)
 
 
-def _select(pick: jnp.ndarray, new, old):
-    """Per slot ``pick [B]``: the leaves of ``new`` where True, of ``old`` elsewhere."""
-    return jax.tree.map(
-        lambda a, b: jnp.where(pick.reshape(pick.shape + (1,) * (a.ndim - 1)), a, b), new, old)
-
-
 def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callable, Callable]:
     """``(bc_step, make_stream)`` for ``config`` (module docstring); ``env_for(
     state.perception) -> (env, reset_batch)`` from :func:`s2d_jax.rl.perception.make_env_for`
@@ -123,7 +117,7 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
             # Ended slots restart with fresh episodes; their carries start from the updated
             # parameters (the instruction encoding is recomputed in the loss anyway).
             env0, carry0, valid0 = fresh(state.params, env_pair, key_ep, key_reset)
-            pick = lambda new, old: _select(ended, new, old)
+            pick = lambda new, old: batch_env.select_slots(ended, new, old)
             state = state.replace(stream=BCStream(
                 env_state=pick(env0, roll.final_state),
                 policy_carry=pick(carry0[0], jax.lax.stop_gradient(carry_end[0])),

@@ -125,9 +125,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
                                            d.d_start, next_state.obs.pose_est[:, :3],
                                            emb_next, txt_emb, rparams)
             live = state.done < 0.5
-            rstate_new = jax.tree.map(
-                lambda a, b: jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                rstate_new, rstate)
+            rstate_new = batch_env.select_slots(live, rstate_new, rstate)
             return rstate_new, {k: jnp.where(live, v, 0.0) for k, v in terms.items()}
 
         return hook

@@ -122,7 +122,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         copy = lambda t: jax.tree.map(jnp.copy, t)
         state = new_train_state(copy(params), bc_opt, key, perception=copy(perception),
                                 mesh=mesh)
-        if config.bc.chunk > 0:
+        if config.bc.chunk > 0:  # at chunk 0 make_stream is the identity: no compile
             state = make_stream(state, jax.random.split(key)[1])
         return state
 
