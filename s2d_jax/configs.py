@@ -670,16 +670,20 @@ _PRESETS: dict[str, TrainConfig] = {
         eval_every=2,
         checkpoint_every=2,
     ),
-    # aerialvln-synth on one GPU: 64x64 views, d_h 128, H 16; BC on whole expert
-    # trajectories and GRPO rollouts of AERIALVLN_HORIZON steps, both through stored
-    # carries (memory plan: docs/PERFORMANCE.md, "AerialVLN memory").
+    # aerialvln-synth on one GPU: 64x64 views, d_h 128, H 16; BC streams 128 expert
+    # episodes in chunks of 50 actions (each runs whole, to the expert's STOP) and GRPO rolls
+    # out AERIALVLN_HORIZON steps, both through stored carries (memory plan:
+    # docs/PERFORMANCE.md, "AerialVLN memory"). On an H200 (seed 0, 256 episodes a split)
+    # streaming 1800 x 128 x 50 gave BC val_unseen SR 7.0 % where 600 fresh batches of 64
+    # episodes over T 200 (the same labels per step, a quarter of the sequential depth a
+    # step) gave 2.0 % (docs/RESULTS.md, "AerialVLN, streamed BC").
     "aerialvln": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=64, height=64),
                                 task=AERIALVLN_TASK),
         model=ModelConfig(d_h=128, history=16, max_nodes=128),
         clip=ClipConfig(steps=1000, batch=256),
         detect=DetectConfig(steps=1500, batch=128, episodes=256),
-        bc=BCConfig(steps=600, batch=64, lr=2e-3, horizon=AERIALVLN_HORIZON, replay="stored"),
+        bc=BCConfig(steps=1800, batch=128, lr=2e-3, chunk=50, replay="stored"),
         grpo=GRPOConfig(iterations=40, episodes_per_iter=16, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=10),
@@ -700,8 +704,7 @@ _PRESETS: dict[str, TrainConfig] = {
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
         detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
-        bc=BCConfig(steps=2, batch=2, lr=3e-3, horizon=AERIALVLN_HORIZON, replay="stored",
-                    schedule_steps=200),
+        bc=BCConfig(steps=2, batch=2, lr=3e-3, chunk=50, replay="stored", schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=1, group_size=2, epochs=1,
                         minibatches=1, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=2),

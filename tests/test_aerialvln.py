@@ -34,11 +34,15 @@ def test_training_horizon_covers_the_expert_routes():
     cfg = preset("aerialvln")
     steps = route_report.expert_steps("train", cfg.env, 64)
     assert steps.min() >= 20  # long routes: hundreds of metres in 5 m steps
-    for sec in (cfg.bc, cfg.grpo):
-        assert sec.horizon == AERIALVLN_HORIZON and sec.horizon <= cfg.env.max_steps
+    # GRPO rolls out AERIALVLN_HORIZON steps, which must cover 95 % of the routes.
+    assert cfg.grpo.horizon == AERIALVLN_HORIZON <= cfg.env.max_steps
     assert np.mean(steps <= AERIALVLN_HORIZON) >= 0.95, np.sort(steps)[-8:]
+    # BC streams whole expert episodes (no horizon): each runs to the expert's STOP, cut
+    # only at env.max_steps, which lies beyond every route measured.
+    assert cfg.bc.chunk > 0 and cfg.bc.horizon == 0 and cfg.env.max_steps >= steps.max() + 2
     smoke = preset("aerialvln_smoke")
-    assert smoke.bc.horizon == smoke.grpo.horizon == AERIALVLN_HORIZON
+    assert smoke.grpo.horizon == AERIALVLN_HORIZON
+    assert smoke.bc.chunk > 0 and smoke.bc.horizon == 0
     assert smoke.env.task == cfg.env.task and smoke.env.max_steps >= steps.max() + 2
 
 
