@@ -15,10 +15,11 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; measured 8 min 47 s to 15 min 12 s "
-                       "on a 2-core EPYC whose speed varied 1.7x, seeds 0-2, val_unseen SR "
-                       "12.5-26.6 %; docs/RESULTS.md)",
-             "full": "one GPU (not yet timed with learned perception; with earlier code "
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; with the climb stated, seeds 0-2 "
+                       "took 10 min 55 s to 11 min 40 s on a 2-core EPYC and gave val_unseen "
+                       "SR 12.5-17.2 %, BC alone 14.1-18.8 %; docs/RESULTS.md)",
+             "full": "one GPU (not yet timed with learned perception or run with the "
+                     "climb stated; with earlier code "
                      "and the oracle's labels 5 min 24 s on an H200, 8 min 42 s on an "
                      "H100 before background compilation)",
              "smoke": "the tests",

@@ -596,6 +596,14 @@ def check_model_env(c: ModelConfig, *, fov_deg: float, m_max: int) -> None:
 # ----------------------------------------------------------------------------- presets
 
 OPENFLY_ENV = EnvConfig()
+# openfly-synth as the quick and full presets train and evaluate it: the opening's climb is
+# a stated 9 m (three 3 m steps), so that how far to climb is in the words. With z_c drawn
+# freely, 68-79 % of the expert's labels along a cloned policy's own path were vertical
+# moves (15 % along the expert's route), and DAgger with that expert halved the SR; with
+# the climb stated BC alone reached val_unseen SR 14.1-18.8 % over seeds 0-2 against
+# 10.9-15.6 % (docs/RESULTS.md, "The quick preset with the climb stated"). The registry's
+# "openfly-synth" (OPENFLY_ENV) and the smoke preset keep the rule-free sampler.
+OPENFLY_TASK = dataclasses.replace(OPENFLY_ENV.task, stated_climb=9.0)
 AERIALVLN_ENV = EnvConfig(
     preset="aerialvln", protocol="aerialvln", max_steps=500,
     task=TaskConfig(max_subgoals=4, min_subgoals=3, max_ref_len=256, max_tokens=64),
@@ -629,6 +637,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # the detector 1,200 steps instead of 300 (held-out AP@0.5 0.12 at 300 steps, 0.33 at
     # 1,500; docs/RESULTS.md). GRPO runs 16 iterations.
     "quick": TrainConfig(
+        env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
         clip=ClipConfig(steps=150, batch=64),
         detect=DetectConfig(steps=1200, batch=32, episodes=64),  # episodes = eval.episodes
         bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored"),
@@ -644,7 +653,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # time steps rather than by the batch, so BC runs half the steps at twice the batch;
     # GRPO takes 2 minibatches for the same reason.
     "full": TrainConfig(
-        env=EnvConfig(camera=CameraConfig(width=64, height=64)),
+        env=EnvConfig(camera=CameraConfig(width=64, height=64), task=OPENFLY_TASK),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
         clip=ClipConfig(steps=1000, batch=256),
         detect=DetectConfig(steps=1500, batch=128, episodes=256),

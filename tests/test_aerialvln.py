@@ -69,13 +69,15 @@ def _opening(words: list[str]) -> str:
     return "level"
 
 
-def test_the_opening_climb_is_stated():
-    """With stated_climb = 10 m (the aerialvln presets) every route's first leg climbs
-    exactly 10 m, descends 10 m or stays at z0, and the opening clause says which."""
+@pytest.mark.parametrize("name, climb", [("aerialvln", 10.0), ("quick", 9.0)])
+def test_the_opening_climb_is_stated(name, climb):
+    """With stated_climb = s (10 m in the aerialvln presets, 9 m = three 3 m steps in the
+    openfly-synth ones) every route's first leg climbs exactly s, descends s or stays at
+    z0, and the opening clause says which."""
     from s2d_jax.envs import language
 
-    env = preset("aerialvln").env
-    assert env.task.stated_climb == 10.0
+    env = preset(name).env
+    assert env.task.stated_climb == climb
     eps = jax.device_get(splits.make_split("train", 32, env))
     vocab = language.default_vocabulary()
     kinds = []
@@ -86,7 +88,7 @@ def test_the_opening_climb_is_stated():
         dz = float(z_cruise - eps.start_pose[i, 2])
         words = [vocab.words[t] for t, m in zip(eps.tokens[i], eps.token_mask[i])
                  if m and t > language.EOS]
-        kind = {10.0: "climb", -10.0: "descend", 0.0: "level"}[round(dz, 3)]
+        kind = {climb: "climb", -climb: "descend", 0.0: "level"}[round(dz, 3)]
         assert _opening(words) == kind, (dz, " ".join(words))
         kinds.append(kind)
     assert set(kinds) == {"climb", "descend", "level"}
