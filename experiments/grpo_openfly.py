@@ -16,7 +16,7 @@ import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
 SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; with the climb stated, seeds 0-2 "
-                       "took 10 min 55 s to 11 min 40 s on a 2-core EPYC and gave val_unseen "
+                       "took 10 min 55 s to 11 min 41 s on a 2-core EPYC and gave val_unseen "
                        "SR 12.5-17.2 %, BC alone 14.1-18.8 %; docs/RESULTS.md)",
              "full": "one GPU (not yet timed with learned perception or run with the "
                      "climb stated; with earlier code "

@@ -684,8 +684,8 @@ _PRESETS: dict[str, TrainConfig] = {
     # out AERIALVLN_HORIZON steps, both through stored carries (memory plan:
     # docs/PERFORMANCE.md, "AerialVLN memory"). On an H200 (seed 0, 256 episodes a split)
     # streaming 1800 x 128 x 50 gave BC val_unseen SR 7.0 % where 600 fresh batches of 64
-    # episodes over T 200 (the same labels per step, a quarter of the sequential depth a
-    # step) gave 2.0 % (docs/RESULTS.md, "AerialVLN, streamed BC").
+    # episodes over T 200 (twice the steps per update at four times the sequential depth,
+    # a third of the updates) gave 2.0 % (docs/RESULTS.md, "AerialVLN, streamed BC").
     "aerialvln": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=64, height=64),
                                 task=AERIALVLN_TASK),
