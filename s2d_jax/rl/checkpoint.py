@@ -10,7 +10,10 @@ Each stage writes into its own directory with a ``CheckpointManager``; writes
 are atomic (orbax finalises a step directory only when it is complete), so a
 run killed at any moment resumes from its last finished checkpoint. Every
 checkpoint carries the JSON of the configuration that produced it, and a
-restore under another configuration stops with one clear message.
+restore under another configuration stops with one clear message. A field added to the
+configuration since the checkpoint was written reads as its default there (the code before
+the field behaved as its default does), so adding a field keeps earlier run directories
+resumable while they are run with that default.
 """
 
 from __future__ import annotations
@@ -28,9 +31,14 @@ import orbax.checkpoint as ocp
 class Checkpointer:
     """Thin wrapper over ``ocp.CheckpointManager`` for one training stage."""
 
-    def __init__(self, directory: str, config_json: dict, max_to_keep: int = 2):
+    def __init__(self, directory: str, config_json: dict, max_to_keep: int = 2,
+                 defaults: dict | None = None):
         self.directory = os.path.abspath(directory)
         self._config = json.loads(json.dumps(config_json))
+        # The configuration's field defaults (same layout): what a saved JSON that lacks a
+        # key, written before that field existed, ran with.
+        self._defaults = (json.loads(json.dumps(defaults, default=float))
+                          if defaults is not None else None)
         self._mngr = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
@@ -51,8 +59,9 @@ class Checkpointer:
             raise ValueError(f"no checkpoint found in {self.directory}")
         meta = self._mngr.restore(step, args=ocp.args.Composite(
             meta=ocp.args.JsonRestore()))["meta"]
-        if meta.get("config") != self._config:
-            diff = _first_difference(meta.get("config"), self._config)
+        saved = with_defaults(meta.get("config"), self._defaults)
+        if saved != self._config:
+            diff = _first_difference(saved, self._config)
             raise ValueError(f"checkpoint {self.directory} (step {step}) was written by another "
                              f"configuration: {diff}")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
@@ -69,8 +78,23 @@ class Checkpointer:
 
 
 def stage_checkpointer(run_dir: str, stage: str, config_json: dict) -> Checkpointer:
-    """The checkpoints of ``stage`` in the run directory ``run_dir`` (module docstring)."""
-    return Checkpointer(os.path.join(run_dir, "ckpt", stage), config_json)
+    """The checkpoints of ``stage`` in the run directory ``run_dir`` (module docstring);
+    ``config_json`` is a ``TrainConfig``'s :func:`~s2d_jax.configs.to_dict`."""
+    from s2d_jax.configs import TrainConfig, to_dict
+
+    return Checkpointer(os.path.join(run_dir, "ckpt", stage), config_json,
+                        defaults=to_dict(TrainConfig()))
+
+
+def with_defaults(saved, defaults):
+    """``saved`` (a configuration's JSON) with every key of ``defaults`` it lacks, at any
+    depth, filled in from ``defaults``; keys only ``saved`` has stay (a removed field is a
+    difference). Non-dict values are returned as they are."""
+    if not (isinstance(saved, dict) and isinstance(defaults, dict)):
+        return saved
+    out = {k: with_defaults(v, defaults.get(k)) for k, v in saved.items()}
+    out.update({k: v for k, v in defaults.items() if k not in saved})
+    return out
 
 
 def restore_latest(ckpt: Checkpointer, like: Any) -> tuple[Any, int]:

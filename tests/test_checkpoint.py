@@ -1,0 +1,38 @@
+"""Stage checkpoints against configurations that gained a field since they were written."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from s2d_jax.rl.checkpoint import Checkpointer, with_defaults
+
+DEFAULTS = {"seed": 0, "bc": {"steps": 300, "image_sigma": 0.0}, "env": {"max_steps": 100}}
+
+
+def test_with_defaults_fills_only_missing_keys_at_any_depth():
+    saved = {"seed": 3, "bc": {"steps": 700}, "env": {"max_steps": 40}, "gone": 1}
+    assert with_defaults(saved, DEFAULTS) == {
+        "seed": 3, "bc": {"steps": 700, "image_sigma": 0.0}, "env": {"max_steps": 40},
+        "gone": 1}  # a saved value wins; a key the defaults lack stays
+    assert with_defaults(saved, None) == saved
+
+
+def test_a_field_added_since_the_save_reads_as_its_default(tmp_path):
+    state = {"w": jnp.arange(3.0)}
+    # Written by code that had no bc.image_sigma yet (nor an env section).
+    Checkpointer(str(tmp_path / "bc"), {"seed": 0, "bc": {"steps": 700}}).save(5, state)
+    env = {"max_steps": 100}
+    now = {"seed": 0, "bc": {"steps": 700, "image_sigma": 0.0}, "env": env}
+    restored, _ = Checkpointer(str(tmp_path / "bc"), now, defaults=DEFAULTS).restore(state)
+    np.testing.assert_array_equal(np.asarray(restored["w"]), [0.0, 1.0, 2.0])
+    # The same run asked for with the new field away from its default is another run.
+    noisy = {"seed": 0, "bc": {"steps": 700, "image_sigma": 0.1}, "env": env}
+    with pytest.raises(ValueError, match=r"key 'bc.image_sigma': saved 0.0, current 0.1"):
+        Checkpointer(str(tmp_path / "bc"), noisy, defaults=DEFAULTS).restore(state)
+    # Without defaults (the generic Checkpointer) a missing key is a difference.
+    with pytest.raises(ValueError, match=r"key 'bc.image_sigma': saved None, current 0.0"):
+        Checkpointer(str(tmp_path / "bc"), now).restore(state)
+    # A changed existing field still stops the restore.
+    with pytest.raises(ValueError, match=r"key 'bc.steps': saved 700, current 800"):
+        Checkpointer(str(tmp_path / "bc"), {"seed": 0, "bc": {"steps": 800, "image_sigma": 0.0},
+                                            "env": env}, defaults=DEFAULTS).restore(state)
