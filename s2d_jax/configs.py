@@ -447,6 +447,14 @@ class BCConfig:
     # episode runs to its expert's STOP (or env.max_steps), never cut at a horizon. Needs
     # replay "stored" and horizon 0 (rl/bc_step.py).
     chunk: int = 0
+    # Gaussian RGB noise on BC's training episodes' views (the env's traced
+    # NoiseParams.image_sigma, image in [0, 1]): a domain-randomisation augmentation, not in
+    # the paper, whose encoders are pre-trained on real images. Ours are trained from scratch
+    # on noiseless renders: evaluated at σ = 0.1 the quick preset's three-split SR fell from
+    # 14.1 to 6.1 % (seeds 0-2); trained at 0.1, seed 0 kept 16.7 % at σ = 0.1 but reached
+    # 10.4 % on clean views against 15.1 (docs/RESULTS.md, "Robustness of the quick
+    # preset"). 0 trains on clean views, as before.
+    image_sigma: float = 0.0
 
     def __post_init__(self):
         _one_of(self.replay, GRPO_REPLAYS, "BCConfig.replay")
@@ -463,6 +471,7 @@ class BCConfig:
         _at_least(self, "inflection_weight", 1.0)
         _positive(self, "lr")
         _in_range(self, "dagger_beta", 0.0, 1.0)
+        _at_least(self, "image_sigma", 0.0)
 
 
 @dataclass(frozen=True)

@@ -114,3 +114,25 @@ def test_select_slots_takes_new_leaves_where_picked():
     # Slots 0 and 2 come from `new`, slot 1 from `old`:
     np.testing.assert_array_equal(out["pose"], [[1.0, 1.0], [8.0, 8.0], [3.0, 3.0]])
     np.testing.assert_array_equal(out["t"], [0, 6, 0])
+
+
+def test_training_image_noise_reaches_the_streamed_views(streamed):
+    """``bc.image_sigma`` starts every training episode under that Gaussian image noise:
+    the same starts (same keys, same parameters) as the clean fixture, with the same poses
+    and depth, and RGB that differs from the clean render by the noise. With σ = 0.1 and
+    clipping to [0, 1] the per-pixel difference has a std of at most 0.1 and, for pixels
+    away from 0 and 1 (most of a render: sky, ground and box colours), close to it."""
+    sigma = 0.1
+    trainer = make_train(dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc,
+                                                                          image_sigma=sigma)))
+    params = trainer.init_params(jax.random.PRNGKey(0))
+    noisy = jax.device_get(trainer.bc_init(params, jax.random.PRNGKey(1)).stream.env_state)
+    clean = streamed[1].stream.env_state
+    np.testing.assert_array_equal(np.asarray(noisy.info.noise.image_sigma),
+                                  np.full(CFG.bc.batch, sigma, np.float32))
+    np.testing.assert_array_equal(np.asarray(clean.info.noise.image_sigma), 0.0)
+    np.testing.assert_array_equal(noisy.info.pose, clean.info.pose)
+    np.testing.assert_array_equal(noisy.obs.depth, clean.obs.depth)
+    diff = np.asarray(noisy.obs.rgb) - np.asarray(clean.obs.rgb)
+    assert 0.07 < diff.std() <= sigma + 1e-3, diff.std()
+

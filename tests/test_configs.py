@@ -149,6 +149,7 @@ BAD_VALUES = [
     ("bc.lr", -1e-3, "BCConfig.lr"),
     ("bc.dagger_beta", 1.5, "BCConfig.dagger_beta"),
     ("bc.inflection_weight", 0.5, "BCConfig.inflection_weight"),
+    ("bc.image_sigma", -0.05, "BCConfig.image_sigma"),
     ("bc.horizon", -1, "BCConfig.horizon"),
     ("bc.horizon", 500, "bc.horizon"),  # > env.max_steps (with bc.chunk=0, see below)
     ("bc.horizon", 40, "BCConfig.horizon"),  # the quick preset streams: horizon must be 0

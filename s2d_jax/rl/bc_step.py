@@ -2,7 +2,8 @@
 
 ``make_bc_step(config, env_for, policy) -> (bc_step(state, key) -> (state, metrics),
 make_stream(state, key) -> state)``. Static: every shape, count and switch of
-``config.bc`` and ``config.env`` (batch, horizon or chunk, replay, ``dagger_beta``) and the
+``config.bc`` and ``config.env`` (batch, horizon or chunk, replay, ``dagger_beta``,
+``image_sigma``: the training episodes start under that image noise) and the
 learning-rate schedule; traced: the state and the key, so ``jax.vmap`` over keys runs
 several seeds as one program.
 
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from s2d_jax.configs import BCConfig, TrainConfig
+from s2d_jax.configs import BCConfig, NoiseParams, TrainConfig
 from s2d_jax.rl import batch_env, bc, rollout
 from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
 
@@ -74,7 +75,8 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
     def fresh(params, env_pair, key_ep, key_reset):
         """``batch`` new training episodes: (env state, (policy carry, expert carry), valid)."""
         episodes, valid = batch_env.sample_train(key_ep, b_cfg.batch, env_cfg)
-        state0 = env_pair[1](key_reset, episodes)
+        noise = NoiseParams(image_sigma=b_cfg.image_sigma) if b_cfg.image_sigma > 0 else None
+        state0 = env_pair[1](key_reset, episodes, noise)
         return state0, agent_for(params).init(state0), valid
 
     def make_stream(state: TrainState, key) -> TrainState:
