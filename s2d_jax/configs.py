@@ -451,9 +451,10 @@ class BCConfig:
     # NoiseParams.image_sigma, image in [0, 1]): a domain-randomisation augmentation, not in
     # the paper, whose encoders are pre-trained on real images. Ours are trained from scratch
     # on noiseless renders: evaluated at σ = 0.1 the quick preset's three-split SR fell from
-    # 14.1 to 6.1 % (seeds 0-2); trained at 0.1, seed 0 kept 16.7 % at σ = 0.1 but reached
-    # 10.4 % on clean views against 15.1 (docs/RESULTS.md, "Robustness of the quick
-    # preset"). 0 trains on clean views, as before.
+    # 14.1 to 6.1 % (seeds 0-2). Trained at 0.1, seeds 0 and 1 lost 4.7 and 6.8 points on
+    # clean views, and only seed 0 gained under noise (16.7 % at σ = 0.1 against 5.2; seed
+    # 1: 7.3 against 8.3; docs/RESULTS.md, "Robustness of the quick preset"). 0 trains on
+    # clean views, as before.
     image_sigma: float = 0.0
 
     def __post_init__(self):
