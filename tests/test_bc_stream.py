@@ -135,4 +135,3 @@ def test_training_image_noise_reaches_the_streamed_views(streamed):
     np.testing.assert_array_equal(noisy.obs.depth, clean.obs.depth)
     diff = np.asarray(noisy.obs.rgb) - np.asarray(clean.obs.rgb)
     assert 0.07 < diff.std() <= sigma + 1e-3, diff.std()
-

@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from s2d_jax.configs import TrainConfig, to_dict
+
 
 class Checkpointer:
     """Thin wrapper over ``ocp.CheckpointManager`` for one training stage."""
@@ -80,8 +82,6 @@ class Checkpointer:
 def stage_checkpointer(run_dir: str, stage: str, config_json: dict) -> Checkpointer:
     """The checkpoints of ``stage`` in the run directory ``run_dir`` (module docstring);
     ``config_json`` is a ``TrainConfig``'s :func:`~s2d_jax.configs.to_dict`."""
-    from s2d_jax.configs import TrainConfig, to_dict
-
     return Checkpointer(os.path.join(run_dir, "ckpt", stage), config_json,
                         defaults=to_dict(TrainConfig()))
 
