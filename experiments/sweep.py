@@ -104,8 +104,11 @@ def main(argv=None) -> int:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     run_dir = args.run_dir or os.path.join("runs", f"sweep-{args.kind}-{args.preset}")
-    meta = {"preset": args.preset, "command": " ".join(["python -m experiments.sweep"]
-                                                       + list(argv or sys.argv[1:]))}
+    meta = {"command": " ".join(["python -m experiments.sweep"] + list(argv or sys.argv[1:]))}
+    if sweep is not None:
+        # robust evaluates the source run's own configuration: --preset does not apply there,
+        # and naming the default would mislabel a `full` run as `quick`.
+        meta["preset"] = args.preset
     t0 = time.time()
     try:
         if sweep is None:

@@ -181,7 +181,12 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
     res = _json(os.path.join(robust, "sweep.json"))
     assert len(res["rows"]) == len(V.NOISE_GRID) >= 12 and res["kind"] == "robust"
     assert os.path.exists(os.path.join(robust, "plots", "noise.png"))
-    assert "image_sigma=0.2" in open(os.path.join(robust, "sweep.md")).read()
+    md = open(os.path.join(robust, "sweep.md")).read()
+    assert "image_sigma=0.2" in md
+    # the grid runs the source's configuration: the header names that run, not --preset's
+    # default (a `full` source was once labelled "preset `quick`")
+    assert "preset `" not in md and "preset" not in res
+    assert f"the trained run `{res['source']}` (composite variant)" in md
     clean = res["rows"][0]
     assert clean["name"] == "clean" and clean["compiles"]["jit(evaluate_noise)"] == 1
     assert clean["traces"]["evaluate_noise"] == 1

@@ -133,12 +133,19 @@ def perception_line(per: dict) -> str:
             "every seed and row perceives through it).")
 
 
+def _origin(result: dict) -> str:
+    """What the rows were trained from: a robust grid's source run, or a sweep's preset."""
+    if result["kind"] == "robust":
+        return f"the trained run `{result['source']}` ({result['variant']} variant)"
+    return f"preset `{result.get('preset', '?')}`"
+
+
 def markdown(result: dict) -> str:
     head = headline_split(result)
     first = "Noise setting" if result["kind"] == "robust" else "Variant"
     lines = [f"# {result['title']}", "",
              f"Benchmark: {result['env_preset']}-synth ({result['protocol']} protocol), "
-             f"preset `{result.get('preset', '?')}`, seeds {result['seeds']}, "
+             f"{_origin(result)}, seeds {result['seeds']}, "
              f"{result['episodes']} episodes a split; mean ± std (sample) over seeds. NE in "
              "metres; SR, OSR, SPL, SPLc in percent (SPL: OpenFly's unclipped formula; SPLc: "
              "Anderson et al.).", "", perception_line(result.get("perception", {})), "",
