@@ -18,10 +18,8 @@ import time
 SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; with the climb stated, seeds 0-2 "
                        "took 10 min 55 s to 11 min 41 s on a 2-core EPYC and gave val_unseen "
                        "SR 12.5-17.2 %, BC alone 14.1-18.8 %; docs/RESULTS.md)",
-             "full": "one GPU (not yet timed with learned perception or run with the "
-                     "climb stated; with earlier code "
-                     "and the oracle's labels 5 min 24 s on an H200, 8 min 42 s on an "
-                     "H100 before background compilation)",
+             "full": "one GPU (seed 0, learned perception, climb stated: 5 min 31 s on "
+                     "an H100, val_unseen SR 60.9 %, BC alone 56.6 %; docs/RESULTS.md)",
              "smoke": "the tests",
              "aerialvln": "one GPU (aerialvln-synth, long horizons; experiments.grpo_aerialvln)",
              "aerialvln_smoke": "a 2-core CPU smoke of the aerialvln pipeline (under 3 "

@@ -656,9 +656,8 @@ _PRESETS: dict[str, TrainConfig] = {
         eval=EvalConfig(episodes=64),
         log_every=25, eval_every=175, checkpoint_every=175,
     ),
-    # One GPU (earlier code with the oracle's labels: H200 5 min 24 s with background
-    # compilation, H100 8 min 42 s before it; not yet timed with learned perception; see
-    # docs/PERFORMANCE.md): 64x64 views, d_h 128,
+    # One GPU (learned perception, seed 0, commit f930569: 5 min 31 s on an H100 alone,
+    # from a fresh machine; docs/PERFORMANCE.md): 64x64 views, d_h 128,
     # H 16. On an H100 a BC step of 64 episodes took 0.103 s, bound by the 40 sequential
     # time steps rather than by the batch, so BC runs half the steps at twice the batch;
     # GRPO takes 2 minibatches for the same reason.
