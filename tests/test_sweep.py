@@ -186,7 +186,7 @@ def test_robustness_clean_equals_plain_evaluation(tiny, robust, reference):
     # the grid runs the source's configuration: the header names that run, not --preset's
     # default (a `full` source was once labelled "preset `quick`")
     assert "preset `" not in md and "preset" not in res
-    assert f"the trained run `{res['source']}` (composite variant)" in md
+    assert f"trained as {res['source']} variant composite (" in md
     clean = res["rows"][0]
     assert clean["name"] == "clean" and clean["compiles"]["jit(evaluate_noise)"] == 1
     assert clean["traces"]["evaluate_noise"] == 1

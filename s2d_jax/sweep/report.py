@@ -7,6 +7,9 @@ Metrics: NE (m), SR, OSR, SPL, SPLc (%), plus nDTW and SDTW (%) under the Aerial
 protocol; std is the sample standard deviation over seeds (0 for one seed).
 ``perception``: ``{"mode": "learned" | "oracle"}`` and, when learned, where the frozen
 detector came from and its held-out quality (``ap50``, ``ground_recall``, ...) when known.
+A training sweep records its ``preset``; the robustness sweep its ``source`` directory,
+``variant`` and ``trained`` (what the evaluated parameters are: a sweep variant or a main
+job's checkpoint).
 
 ``sweep.md`` lays each sweep out as the paper's tables (mean ± std over seeds) for the
 headline split (val_unseen when evaluated), the paper's figures in their own table under a
@@ -134,9 +137,10 @@ def perception_line(per: dict) -> str:
 
 
 def _origin(result: dict) -> str:
-    """What the rows were trained from: a robust grid's source run, or a sweep's preset."""
+    """What the rows were trained from: a robust grid's source (robust.Source's description:
+    a sweep variant or a main job's checkpoint), or a sweep's preset."""
     if result["kind"] == "robust":
-        return f"the trained run `{result['source']}` ({result['variant']} variant)"
+        return f"trained as {result['trained']}"
     return f"preset `{result.get('preset', '?')}`"
 
 

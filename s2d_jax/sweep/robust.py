@@ -212,7 +212,7 @@ def run_robust(source: str, run_dir: str, variant: str = "full",
     title = f"Robustness of {desc}"
     result = report.sweep_record("robust", title, note(cfg.perception), cfg, seeds, rows,
                                  wall_s=time.perf_counter() - t0,
-                                 meta=dict(meta or {}, source=source, variant=variant,
+                                 meta=dict(meta or {}, source=source, variant=variant, trained=desc,
                                            eval_s=round(eval_s, 2), settings=len(settings)),
                                  perception=src.perception_record)
     report.write_outputs(run_dir, result)
