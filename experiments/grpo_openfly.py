@@ -82,6 +82,10 @@ def parse_args(argv=None, default_preset: str = "quick",
                    help="compile the BC and GRPO steps and the evaluation rollouts in a "
                         "background thread while the earlier stages run (default: on, on a "
                         "CPU too, where XLA leaves part of the second core idle)")
+    p.add_argument("--overlap", default="auto", choices=("auto", "on", "off"),
+                   help="train the image-text encoder beside the detector, and compile in "
+                        "several background threads (default auto: on a host of 8 or more "
+                        "cores, off below)")
     return p.parse_args(argv)
 
 
@@ -123,7 +127,8 @@ def main(argv=None, **parser_kwargs) -> int:
     try:
         precompile = args.precompile == "on"
         results = run(config, run_dir, stages, resume=args.resume,
-                      progress=not args.no_progress, precompile=precompile)
+                      progress=not args.no_progress, precompile=precompile,
+                      overlap={"auto": None, "on": True, "off": False}[args.overlap])
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -93,7 +93,8 @@ class RunLogger:
 
 
 class Precompiler:
-    """Compiles the later stages' jitted steps in a background thread.
+    """Compiles the later stages' jitted steps in background threads (``workers``; the jobs
+    start in the order they are submitted).
 
     XLA compilation is host work: while the accelerator trains the image–text encoder and
     behaviour-clones, one host thread lowers and compiles the GRPO step and the evaluation
@@ -103,8 +104,8 @@ class Precompiler:
     and each step compiles when first called, as before.
     """
 
-    def __init__(self, enabled: bool):
-        self._pool = concurrent.futures.ThreadPoolExecutor(1) if enabled else None
+    def __init__(self, enabled: bool, workers: int = 1):
+        self._pool = concurrent.futures.ThreadPoolExecutor(workers) if enabled else None
         self._jobs: dict[str, concurrent.futures.Future] = {}
 
     def submit(self, name: str, fn, make_args) -> None:
@@ -155,7 +156,8 @@ def restore_trained(run_dir: str, saved: dict, trainer, stage: str = "bc") -> tu
 
 
 def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
-        progress: bool = True, precompile: bool = True, trainer=None) -> dict:
+        progress: bool = True, precompile: bool = True, trainer=None,
+        overlap: bool | None = None) -> dict:
     """Run the requested stages in ``run_dir``; returns the results dict.
 
     ``trainer``: a :func:`make_train` result to reuse (its compiled steps), built for a
@@ -167,6 +169,12 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     busy, and the compiles that must happen anyway fill the rest (the ``quick`` preset on a
     2-core EPYC: 64–101 s shorter, the same numbers, ~1 GB more peak memory;
     docs/PERFORMANCE.md).
+
+    ``overlap``: train the image–text encoder in a second host thread while the detector
+    trains (the two stages are independent: neither reads the other's parameters), and
+    build the run's initial parameters and episodes side by side; the parameters and
+    results are the same as one after the other. Default (None): on where the host has
+    cores to spare for it (``host_threads() > 1``), off on a 2-core CPU.
     """
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
@@ -183,26 +191,55 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(cfg_json, f, indent=2, default=float)
     cfg_json = json.loads(json.dumps(cfg_json, default=float))
+    t_setup = time.time()
     logger = RunLogger(run_dir, resume)
     k_clip, k_init, k_bc, k_grpo, k_eval, k_det = stage_keys(config.seed)
     trainer = make_train(config) if trainer is None else trainer
     env_cfg = config.env
     ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:4]}
-    val_small = splits.make_split("val_unseen", min(32, config.eval.episodes), env_cfg)
-    clip_like = clip.init_for(jax.random.PRNGKey(0), env_cfg, config.clip)
-    params0 = trainer.init_params(k_init)
-    # The detector's shapes (learned perception), or None with oracle perception.
-    det_like = (detect.init_params(jax.random.PRNGKey(0), env_cfg, config.detect)
-                if config.perception == "learned" else None)
-    pre = Precompiler(precompile)
+    overlap = host_threads() > 1 if overlap is None else overlap
+    # Four independent programs, each compiled on first use (host work that releases the
+    # GIL): the quick evaluations' episodes, the encoder's and the detector's shapes
+    # (learned perception; None with oracle) and the policy's initial parameters.
+    setup = {
+        "val_small": lambda: splits.make_split("val_unseen", min(32, config.eval.episodes),
+                                               env_cfg),
+        "clip_like": lambda: clip.init_for(jax.random.PRNGKey(0), env_cfg, config.clip),
+        "det_like": lambda: (detect.init_params(jax.random.PRNGKey(0), env_cfg, config.detect)
+                             if config.perception == "learned" else None),
+        "params0": lambda: trainer.init_params(k_init),
+    }
+    built = _side_by_side(setup, 4 if overlap else 1)
+    val_small, clip_like, det_like, params0 = (built[k] for k in setup)
+    pre = Precompiler(precompile, workers=host_threads() if overlap else 1)
     try:
         _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, det_like,
                          val_small, (k_bc, k_grpo, k_eval))
         return _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre,
                            val_small, clip_like, det_like, params0,
-                           (k_clip, k_det, k_bc, k_grpo, k_eval))
+                           (k_clip, k_det, k_bc, k_grpo, k_eval), overlap,
+                           time.time() - t_setup)
     finally:
         pre.close()
+
+
+def host_threads() -> int:
+    """Host threads the main job gives to work beside the accelerator's: compiles in the
+    background and the encoder's training beside the detector's. 1 on a machine of fewer
+    than 8 cores (on a 2-core CPU, XLA's own threads already keep the cores busy), else
+    cores // 4, at most 4 (a 16-core GPU host: 4)."""
+    cores = os.cpu_count() or 1
+    return 1 if cores < 8 else min(4, cores // 4)
+
+
+def _side_by_side(jobs: dict, workers: int) -> dict:
+    """``{name: job()}``, the jobs run in ``workers`` host threads (1: one after another, in
+    order, in this thread)."""
+    if workers <= 1:
+        return {k: f() for k, f in jobs.items()}
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        futures = {k: pool.submit(f) for k, f in jobs.items()}
+        return {k: f.result() for k, f in futures.items()}
 
 
 def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, clip_like,
@@ -237,40 +274,65 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
 
 
-def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, val_small,
-                clip_like, det_like, params0, keys) -> dict:
-    k_clip, k_det, k_bc, k_grpo, k_eval = keys
-    env_cfg = config.env
+def _train_encoder(config, key) -> tuple:
+    """The ``clip`` stage's work: ψ_I, ψ_T trained from ``key`` and their metrics, the
+    held-out retrieval accuracy among 16 test-split descriptions included."""
+    params, metrics = clip.train_clip(key, config.env, config.clip)
+    n_ret = 16
+    metrics.update({"clip/retrieval_top1_test": float(clip.retrieval_accuracy(
+        params, key, config.env, n_ret, "test")), "clip/retrieval_chance": 1.0 / n_ret})
+    return params, metrics
 
-    clock = {"start": time.time()}
+
+def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, val_small,
+                clip_like, det_like, params0, keys, overlap, setup_s) -> dict:
+    k_clip, k_det, k_bc, k_grpo, k_eval = keys
+    clock = {"setup": setup_s, "start": time.time()}
 
     def lap(stage):  # wall time of each stage, compilation the thread did not hide included
         now = time.time()
         clock[stage], clock["start"] = now - clock["start"], now
 
-    # ---- stage: frozen image–text encoder ψ_I, ψ_T
-    if ckpts["clip"].latest_step() is not None:
-        clip_params, _ = ckpts["clip"].restore(clip_like)
-    elif "clip" in stages or "grpo" in stages:
-        if progress:
-            print(f"clip: training the frozen image-text encoder ({config.clip.steps} steps)")
-        clip_params, cm = clip.train_clip(k_clip, env_cfg, config.clip)
-        n_ret = 16
-        cm.update({"clip/retrieval_top1_test": float(clip.retrieval_accuracy(
-            clip_params, k_clip, env_cfg, n_ret, "test")), "clip/retrieval_chance": 1.0 / n_ret})
+    # ---- stages: the frozen image–text encoder ψ_I, ψ_T and learned perception (the
+    # detector and grounding head, frozen afterwards). Independent of each other: with
+    # ``overlap`` the encoder trains in a second thread while the detector trains here.
+    train_clip = (ckpts["clip"].latest_step() is None
+                  and ("clip" in stages or "grpo" in stages))
+
+    def finish_clip(trained):
+        """The encoder's parameters: restored, else ``trained`` (logged and saved), else the
+        untrained shapes (no stage of this call uses it)."""
+        if not train_clip:
+            return ckpts["clip"].restore(clip_like)[0] if ckpts["clip"].latest_step() \
+                is not None else clip_like
+        params, cm = trained
         if progress:
             print(f"clip: loss {cm['clip/loss']:.3f}, held-out retrieval top-1 "
-                  f"{cm['clip/retrieval_top1_test']:.2f} (chance {1.0 / n_ret:.3f})")
+                  f"{cm['clip/retrieval_top1_test']:.2f} (chance "
+                  f"{cm['clip/retrieval_chance']:.3f})")
         logger.log("clip", config.clip.steps, cm)
-        ckpts["clip"].save(config.clip.steps, clip_params)
-    else:
-        clip_params = clip_like
-    lap("clip")
+        ckpts["clip"].save(config.clip.steps, params)
+        return params
 
-    # ---- stage: learned perception, the detector and grounding head (frozen afterwards)
-    det_params = train_perception(config, stages, progress, logger, ckpts["detect"], det_like,
-                                  k_det)
-    lap("detect")
+    if train_clip and progress:
+        print(f"clip: training the frozen image-text encoder ({config.clip.steps} steps)")
+    perceive = lambda: train_perception(config, stages, progress, logger, ckpts["detect"],
+                                        det_like, k_det)
+    if not (overlap and train_clip and det_like is not None):
+        clip_params = finish_clip(_train_encoder(config, k_clip) if train_clip else None)
+        lap("clip")
+        det_params = perceive()
+        lap("detect")
+    else:
+        with concurrent.futures.ThreadPoolExecutor(1) as side:
+            job = side.submit(lambda: (time.time(), _train_encoder(config, k_clip), time.time()))
+            det_params = perceive()
+            lap("detect")
+            t0, trained, t1 = job.result()
+        # The encoder's own wall time beside the detector's, and the two together.
+        clock["clip"], clock["overlap"] = t1 - t0, time.time() - clock["start"] + clock["detect"]
+        clip_params = finish_clip(trained)
+        clock["start"] = time.time()
 
     def quick_eval(params):
         pre.wait("quick_eval")
@@ -327,11 +389,24 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     lap("eval")
     times = {f"time/{k}_s": round(v, 1) for k, v in clock.items() if k != "start"}
     logger.log("time", 0, times)
-    print("stage wall times: " + ", ".join(f"{k[5:-2]} {v:.0f} s" for k, v in times.items()))
+    print(wall_times_line(clock))
     logger.close()
     for c in ckpts.values():
         c.close()
     return results
+
+
+def wall_times_line(clock: dict) -> str:
+    """The console's line of stage wall times, e.g. "stage wall times: setup 9 s, clip 40 s,
+    detect 50 s, ...", where the encoder trained beside the detector "clip 40 s beside
+    detect 50 s (both 52 s)"."""
+    parts = [f"{k} {clock[k]:.0f} s" for k in ("setup", "clip", "detect", "bc", "grpo", "eval")
+             if k in clock]
+    if "overlap" in clock:
+        parts = [p for p in parts if not p.startswith(("clip ", "detect "))]
+        parts.insert(1, f"clip {clock['clip']:.0f} s beside detect {clock['detect']:.0f} s "
+                        f"(both {clock['overlap']:.0f} s)")
+    return "stage wall times: " + ", ".join(parts)
 
 
 def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_like, key):

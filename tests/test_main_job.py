@@ -54,10 +54,13 @@ def config():
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, config, smoke_trainer):
     run_dir = str(tmp_path_factory.mktemp("full"))
-    # Background compilation on (its default is off on a CPU backend): the BC and GRPO steps
-    # and the evaluation rollouts compile in a thread; the resumed run below calls them
-    # from the main thread, and both must end with the same results.
-    results = run(config, run_dir, progress=False, precompile=True, trainer=smoke_trainer)
+    # Background compilation and overlap on (overlap's default is off on a 2-core host): the
+    # BC and GRPO steps and the evaluation rollouts compile in a thread, the initial
+    # parameters and episodes are built in four, and the encoder trains in a thread beside
+    # the detector; the resumed run below does each in the main thread, one after another,
+    # and both must end with the same results.
+    results = run(config, run_dir, progress=False, precompile=True, trainer=smoke_trainer,
+                  overlap=True)
     return run_dir, results
 
 
@@ -84,7 +87,10 @@ def test_smoke_run_writes_every_output(full_run):
                 "train/return", "eval/sr"):
         assert key in grpo[-1], key
     (times,) = [r for r in recs if r["stage"] == "time"]  # stage wall times, one record
-    assert all(times[f"time/{s}_s"] > 0.0 for s in ("clip", "detect", "bc", "grpo", "eval"))
+    assert all(times[f"time/{s}_s"] > 0.0 for s in ("setup", "clip", "detect", "bc", "grpo",
+                                                    "eval", "overlap"))
+    # clip and detect side by side: together they took at least the longer one's time
+    assert times["time/overlap_s"] >= max(times["time/clip_s"], times["time/detect_s"]) - 0.2
     with open(os.path.join(run_dir, "config.json")) as f:
         assert json.load(f)["bc"]["steps"] == 4
 
@@ -142,7 +148,7 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config, smo
     (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
         run(config, str(run_dir), progress=False, trainer=smoke_trainer)
-    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False,
+    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False, overlap=False,
                   trainer=smoke_trainer)
     assert resumed == results
     # the same compiled steps served both runs: none was traced twice
@@ -150,6 +156,17 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config, smo
     with open(run_dir / "metrics.jsonl") as f:
         stages = [json.loads(line)["stage"] for line in f]
     assert stages.count("grpo") == config.grpo.iterations  # GRPO replayed once, BC not at all
+
+
+def test_wall_times_line_names_the_stages_that_ran_side_by_side():
+    from s2d_jax.experiment import wall_times_line
+
+    clock = {"setup": 9.2, "clip": 40.4, "detect": 50.0, "bc": 127.0, "grpo": 44.0, "eval": 7.0}
+    assert wall_times_line(clock) == ("stage wall times: setup 9 s, clip 40 s, detect 50 s, "
+                                      "bc 127 s, grpo 44 s, eval 7 s")
+    assert wall_times_line(dict(clock, overlap=52.3)) == (
+        "stage wall times: setup 9 s, clip 40 s beside detect 50 s (both 52 s), bc 127 s, "
+        "grpo 44 s, eval 7 s")
 
 
 def test_precompiler_compiles_ahead_and_reraises_in_the_caller(caplog):
