@@ -448,13 +448,16 @@ class BCConfig:
     # replay "stored" and horizon 0 (rl/bc_step.py).
     chunk: int = 0
     # Gaussian RGB noise on BC's training episodes' views (the env's traced
-    # NoiseParams.image_sigma, image in [0, 1]): a domain-randomisation augmentation, not in
-    # the paper, whose encoders are pre-trained on real images. Ours are trained from scratch
-    # on noiseless renders: evaluated at σ = 0.1 the quick preset's three-split SR fell from
-    # 14.1 to 6.1 % (seeds 0-2). Trained at 0.1, seeds 0 and 1 lost 4.7 and 6.8 points on
-    # clean views, and only seed 0 gained under noise (16.7 % at σ = 0.1 against 5.2; seed
-    # 1: 7.3 against 8.3; docs/RESULTS.md, "Robustness of the quick preset"). 0 trains on
-    # clean views, as before.
+    # NoiseParams.image_sigma, image in [0, 1]), each episode's σ drawn from
+    # U[0, image_sigma] as CLIP's and the detector's views draw theirs from U[0, 0.03]: a
+    # domain-randomisation augmentation, not in the paper, whose encoders are pre-trained on
+    # real images. Ours are trained from scratch on renders: evaluated at σ = 0.1 the quick
+    # preset's three-split SR fell from 14.1 to 6.1 % (seeds 0-2), and the full preset's
+    # policy falls as far with exact (oracle) detections as with its own, so it is the
+    # policy's image encoder that breaks, not the detector (docs/RESULTS.md). With a fixed
+    # σ = 0.1 for every episode (the code before σ was drawn), quick seeds 0 and 1 lost 4.7
+    # and 6.8 points on clean views and only seed 0 gained under noise ("Robustness of the
+    # quick preset"). 0 trains on clean views, as before.
     image_sigma: float = 0.0
 
     def __post_init__(self):

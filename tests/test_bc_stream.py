@@ -117,21 +117,27 @@ def test_select_slots_takes_new_leaves_where_picked():
 
 
 def test_training_image_noise_reaches_the_streamed_views(streamed):
-    """``bc.image_sigma`` starts every training episode under that Gaussian image noise:
-    the same starts (same keys, same parameters) as the clean fixture, with the same poses
-    and depth, and RGB that differs from the clean render by the noise. With σ = 0.1 and
-    clipping to [0, 1] the per-pixel difference has a std of at most 0.1 and, for pixels
-    away from 0 and 1 (most of a render: sky, ground and box colours), close to it."""
-    sigma = 0.1
+    """``bc.image_sigma`` starts each training episode under Gaussian image noise of its
+    own σ ~ U[0, image_sigma]: the same starts (same keys, same parameters) as the clean
+    fixture, with the same poses and depth, and RGB that differs from the clean render by
+    the noise. Clipping to [0, 1] can only shrink a pixel's change, so each episode's
+    per-pixel difference has a std of at most its σ (up to the sampling error) and, for
+    pixels away from 0 and 1 (most of a render: sky, ground and box colours), close to it."""
+    top = 0.1
     trainer = make_train(dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc,
-                                                                          image_sigma=sigma)))
+                                                                          image_sigma=top)))
     params = trainer.init_params(jax.random.PRNGKey(0))
     noisy = jax.device_get(trainer.bc_init(params, jax.random.PRNGKey(1)).stream.env_state)
     clean = streamed[1].stream.env_state
-    np.testing.assert_array_equal(np.asarray(noisy.info.noise.image_sigma),
-                                  np.full(CFG.bc.batch, sigma, np.float32))
+    sigma = np.asarray(noisy.info.noise.image_sigma)
+    assert sigma.shape == (CFG.bc.batch,) and np.all((sigma >= 0.0) & (sigma <= top)), sigma
+    assert np.unique(sigma).size == CFG.bc.batch, sigma  # drawn per episode
     np.testing.assert_array_equal(np.asarray(clean.info.noise.image_sigma), 0.0)
     np.testing.assert_array_equal(noisy.info.pose, clean.info.pose)
     np.testing.assert_array_equal(noisy.obs.depth, clean.obs.depth)
-    diff = np.asarray(noisy.obs.rgb) - np.asarray(clean.obs.rgb)
-    assert 0.07 < diff.std() <= sigma + 1e-3, diff.std()
+    diff = (np.asarray(noisy.obs.rgb) - np.asarray(clean.obs.rgb)).reshape(CFG.bc.batch, -1)
+    std = diff.std(axis=1)
+    # A sample std over n = 16 x 16 x 3 = 768 pixel values errs by about σ / sqrt(2n), 2.6 %
+    # of σ: 8 % is three such errors.
+    assert np.all(std <= 1.08 * sigma + 1e-3), (std, sigma)
+    assert np.all(std >= 0.7 * sigma - 1e-3), (std, sigma)

@@ -3,7 +3,7 @@
 ``make_bc_step(config, env_for, policy) -> (bc_step(state, key) -> (state, metrics),
 make_stream(state, key) -> state)``. Static: every shape, count and switch of
 ``config.bc`` and ``config.env`` (batch, horizon or chunk, replay, ``dagger_beta``,
-``image_sigma``: the training episodes start under that image noise) and the
+``image_sigma``: each training episode runs under image noise σ ~ U[0, image_sigma]) and the
 learning-rate schedule; traced: the state and the key, so ``jax.vmap`` over keys runs
 several seeds as one program.
 
@@ -75,7 +75,10 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
     def fresh(params, env_pair, key_ep, key_reset):
         """``batch`` new training episodes: (env state, (policy carry, expert carry), valid)."""
         episodes, valid = batch_env.sample_train(key_ep, b_cfg.batch, env_cfg)
-        noise = NoiseParams(image_sigma=b_cfg.image_sigma) if b_cfg.image_sigma > 0 else None
+        noise = None
+        if b_cfg.image_sigma > 0:  # each episode's σ ~ U[0, image_sigma], as CLIP's views
+            sigma = jax.random.uniform(jax.random.fold_in(key_reset, 1), (b_cfg.batch,))
+            noise = NoiseParams(image_sigma=sigma * b_cfg.image_sigma)
         state0 = env_pair[1](key_reset, episodes, noise)
         return state0, agent_for(params).init(state0), valid
 

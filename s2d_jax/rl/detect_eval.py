@@ -91,9 +91,12 @@ def average_precision(scores, tp, num_gt: int) -> float:
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))
-def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg: DetectConfig):
+def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg: DetectConfig,
+                image_sigma=0.0):
     """Summed counts over views, one route view per (episode, key) pair, and the per-view
-    rows AP needs (scores and matches of the K best peaks at a near-zero threshold)."""
+    rows AP needs (scores and matches of the K best peaks at a near-zero threshold); the
+    detector sees the views under Gaussian RGB noise ``image_sigma`` (the oracle's
+    targets come from the noise-free instance image)."""
     poses, n = detect.expert_poses(episodes, env_cfg)
     pcfg = env_cfg.perception
     ap_cfg = dataclasses.replace(detect_cfg, score_threshold=1e-3)
@@ -101,7 +104,7 @@ def _eval_views(params, episodes: Episode, keys, env_cfg: EnvConfig, detect_cfg:
     def one(ep, pose_seq, n_i, k):
         k_t, k_r, k_d = jax.random.split(k, 3)
         pose = pose_seq[jax.random.randint(k_t, (), 0, n_i)]
-        rgb, depth, inst = camera.render(ep.scene, pose, env_cfg.camera, k_r)
+        rgb, depth, inst = camera.render(ep.scene, pose, env_cfg.camera, k_r, image_sigma)
         oracle = perception.detect(inst, depth, ep.scene, k_d, NoiseParams(), pcfg)
         oracle_g = perception.ground(inst, ep.scene, ep.mention_mask, pcfg)
         props, gnd = det_lib.perceive(params, rgb, ep.tokens, ep.token_mask, detect_cfg, pcfg)
@@ -153,11 +156,12 @@ def landmark_ap(rows: dict) -> tuple[float, float]:
 
 def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
                       detect_cfg: DetectConfig, episodes: int = 32, views: int = 4,
-                      split: str = "val_unseen") -> dict:
+                      split: str = "val_unseen", image_sigma: float = 0.0) -> dict:
     """Quality of :func:`~s2d_jax.models.detector.perceive` on ``split``'s fixed episodes.
 
-    ``views`` random poses along each episode's expert route, rendered noise-free, are
-    compared with the oracle's proposals and Γ. Returns floats: "det/recall",
+    ``views`` random poses along each episode's expert route, rendered noise-free (or
+    under Gaussian RGB noise ``image_sigma``, image in [0, 1], as the robustness sweep's
+    knob adds it), are compared with the oracle's proposals and Γ. Returns floats: "det/recall",
     "det/precision" (IoU ≥ 0.5, greedy one-to-one matching), "det/cat_acc",
     "det/col_acc" (of matched boxes), "det/ap50" (class-agnostic landmark AP@0.5 over the
     K best peaks of each view), "det/map50" (its mean over landmark categories,
@@ -169,7 +173,8 @@ def evaluate_detector(params: det_lib.DetectorParams, key, env_cfg: EnvConfig,
                          f"{episodes}, {views}")
     eps = splits.make_split(split, episodes, env_cfg)
     keys = jax.random.split(key, episodes * views).reshape(episodes, views, 2)
-    counts, rows = jax.device_get(_eval_views(params, eps, keys, env_cfg, detect_cfg))
+    counts, rows = jax.device_get(_eval_views(params, eps, keys, env_cfg, detect_cfg,
+                                              image_sigma))
     s = {k: float(v) for k, v in counts.items()}
     ap, map_ = landmark_ap(rows)
     ratio = lambda a, b: s[a] / max(s[b], 1.0)
