@@ -659,17 +659,20 @@ _PRESETS: dict[str, TrainConfig] = {
         eval=EvalConfig(episodes=64),
         log_every=25, eval_every=175, checkpoint_every=175,
     ),
-    # One GPU (learned perception, seed 0, commit f930569: 5 min 31 s on an H100 alone,
-    # from a fresh machine; docs/PERFORMANCE.md): 64x64 views, d_h 128,
+    # One GPU (learned perception; 4 min 36 s and 5 min 23 s on two fresh H100 machines,
+    # commits 9f0f2c6 and 52e39de; docs/PERFORMANCE.md): 64x64 views, d_h 128,
     # H 16. On an H100 a BC step of 64 episodes took 0.103 s, bound by the 40 sequential
     # time steps rather than by the batch, so BC runs half the steps at twice the batch;
-    # GRPO takes 2 minibatches for the same reason.
+    # GRPO takes 2 minibatches for the same reason. BC's episodes run under image noise
+    # σ ~ U[0, 0.1]: trained on clean views, seeds 0-2 kept 0.4-2.0 % val_unseen SR at
+    # σ = 0.1 (11-29 % at 0.05); with the noise, seed 2 kept 52.3 % at 0.1 and 57.4 % at
+    # 0.05, and its clean SR was 62.5 % against 61.3 % (docs/RESULTS.md).
     "full": TrainConfig(
         env=EnvConfig(camera=CameraConfig(width=64, height=64), task=OPENFLY_TASK),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
         clip=ClipConfig(steps=1000, batch=256),
         detect=DetectConfig(steps=1500, batch=128, episodes=256),
-        bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40),
+        bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40, image_sigma=0.1),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=60),
         eval=EvalConfig(episodes=256),
