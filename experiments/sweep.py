@@ -3,7 +3,7 @@
     python -m experiments.sweep ladder|loo|reward --preset P [--seeds 3] [--run-dir DIR]
         [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--set key=value ...]
     python -m experiments.sweep robust --source RUN_DIR [--variant full] [--run-dir DIR]
-        [--resume]
+        [--resume]   (the source's own configuration and seeds: no --preset, --seeds, --set)
 
 ladder: Baseline -> + semantic enhancement -> + DTA -> + sparse grounding -> + LOC (BC)
 -> + GRPO (Table 4). loo: full, full - DTA, full - LOC, DTA -> mean of history (BC +
@@ -16,7 +16,8 @@ The benchmark is the preset's env (openfly-synth, or aerialvln-synth for its pre
 Perception is the preset's (learned by default: one detector trained per sweep, from the
 first seed's detect key, shared by every row and kept in detect/; --set perception=oracle
 for the simulator's exact labels); robust evaluates with the source's own detector.
-Outputs in --run-dir (default runs/sweep-<kind>-<preset>): sweep.json, sweep.md,
+Outputs in --run-dir (default runs/sweep-<kind>-<preset>, for robust
+runs/sweep-robust-<source directory's name>[-<variant>]): sweep.json, sweep.md,
 plots/sr_bars.png or plots/noise.png, variants/<name>.json (one a finished variant: --resume
 skips it) with its parameters beside it. --reuse DIR copies finished variants of another
 sweep's run directory that are the same computation (the ladder's "+ LOC" and "full" rows
@@ -47,6 +48,17 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def default_run_dir(kind: str, preset: str | None, source: str | None = None,
+                    variant: str = "full") -> str:
+    """runs/sweep-<kind>-<preset>; robust: runs/sweep-robust-<source's name>[-<variant>]
+    (the source's configuration, not a preset, is what it evaluates)."""
+    if kind == "robust":
+        name = os.path.basename(os.path.normpath(source))
+        return os.path.join("runs", f"sweep-robust-{name}"
+                            + ("" if variant == "full" else f"-{variant}"))
+    return os.path.join("runs", f"sweep-{kind}-{preset}")
+
+
 def parse_args(argv=None):
     from s2d_jax.configs import PRESET_NAMES
 
@@ -54,8 +66,10 @@ def parse_args(argv=None):
                                 description=__doc__.splitlines()[0], epilog=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=KINDS)
-    p.add_argument("--preset", default="quick", choices=PRESET_NAMES)
-    p.add_argument("--seeds", default="3", help="a count (seeds 0..N-1) or a list (default 3)")
+    p.add_argument("--preset", default=None, choices=PRESET_NAMES,
+                   help="ladder, loo, reward: the base configuration (default quick)")
+    p.add_argument("--seeds", default=None,
+                   help="a count (seeds 0..N-1) or a list (default 3)")
     p.add_argument("--run-dir", default=None)
     p.add_argument("--resume", action="store_true", help="skip the finished variants")
     p.add_argument("--reuse", action="append", default=[], metavar="DIR",
@@ -85,13 +99,21 @@ def main(argv=None) -> int:
             if not sep:
                 raise ValueError(f"--set {item!r}: expected KEY=VALUE")
             overrides[key.strip()] = value.strip()
-        base = apply_overrides(preset(args.preset), overrides)
-        seeds = parse_seeds(args.seeds)
         if args.kind == "robust":
+            # The grid evaluates the source run as it was trained: its configuration and
+            # seeds come from its directory, so these options would be silently ignored.
+            given = [f for f, v in (("--preset", args.preset), ("--seeds", args.seeds),
+                                    ("--set", args.overrides)) if v]
+            if given:
+                raise ValueError(f"robust evaluates the source run's own configuration and "
+                                 f"seeds; {', '.join(given)} does not apply")
             if not args.source:
                 raise ValueError("robust needs --source RUN_DIR (a trained run directory)")
             sweep = None
         else:
+            args.preset = args.preset or "quick"
+            base = apply_overrides(preset(args.preset), overrides)
+            seeds = parse_seeds(args.seeds or "3")
             sweep = SWEEPS[args.kind]
             if args.rows:
                 sweep = sweep.select(tuple(r for r in args.rows.split(",") if r))
@@ -103,7 +125,7 @@ def main(argv=None) -> int:
 
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    run_dir = args.run_dir or os.path.join("runs", f"sweep-{args.kind}-{args.preset}")
+    run_dir = args.run_dir or default_run_dir(args.kind, args.preset, args.source, args.variant)
     meta = {"command": " ".join(["python -m experiments.sweep"] + list(argv or sys.argv[1:]))}
     if sweep is not None:
         # robust evaluates the source run's own configuration: --preset does not apply there,

@@ -520,6 +520,11 @@ class GRPOConfig:
 class EvalConfig:
     episodes: int = 64  # per split
     splits: tuple[str, ...] = ("val_seen", "val_unseen", "test")
+    # With learned perception, also evaluate the final policy on the simulator's exact
+    # detections and grounding: the results' row "S2D, oracle perception (same policy)",
+    # the gap the detector costs it. One more evaluation program to compile: on in the GPU
+    # presets and the tests' smoke, off by default (and in quick, for its 2-core budget).
+    oracle_row: bool = False
 
     def __post_init__(self):
         _at_least(self, "episodes", 1)
@@ -675,7 +680,7 @@ _PRESETS: dict[str, TrainConfig] = {
         bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40, image_sigma=0.1),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=60),
-        eval=EvalConfig(episodes=256),
+        eval=EvalConfig(episodes=256, oracle_row=True),
         log_every=50, eval_every=250, checkpoint_every=500,
     ),
     # Tiny end-to-end configuration for the tests (compiles in about a minute on CPU).
@@ -689,7 +694,7 @@ _PRESETS: dict[str, TrainConfig] = {
         bc=BCConfig(steps=4, batch=8, lr=3e-3, horizon=24, schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=2, group_size=2, epochs=1,
                         minibatches=1, horizon=12),
-        eval=EvalConfig(episodes=8),
+        eval=EvalConfig(episodes=8, oracle_row=True),
         log_every=2,
         eval_every=2,
         checkpoint_every=2,
@@ -711,7 +716,7 @@ _PRESETS: dict[str, TrainConfig] = {
         grpo=GRPOConfig(iterations=40, episodes_per_iter=16, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=10),
-        eval=EvalConfig(episodes=256),
+        eval=EvalConfig(episodes=256, oracle_row=True),
         log_every=25, eval_every=100, checkpoint_every=200,
         # Path penalties paid per episode, not per step: with the paper's per-step form GRPO
         # collapsed to an immediate STOP on this benchmark (rl/rewards.py; docs/RESULTS.md,

@@ -272,6 +272,8 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
         pre.submit("eval", trainer.evaluate_rollout,
                    lambda: (params0, *eval_args(), det_like))
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
+        if oracle_row(config):
+            pre.submit("eval_oracle", trainer.evaluate_oracle, lambda: (params0, *eval_args()))
 
 
 def _train_encoder(config, key) -> tuple:
@@ -373,6 +375,7 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
     if "eval" in stages:
         pre.wait("eval")
         pre.wait("baselines")
+        pre.wait("eval_oracle")
         results, rollouts = evaluate_all(trainer, config, params, bc_params, k_eval, progress,
                                          det_params)
         # Which perception the rows were measured with, and the detector's held-out quality.
@@ -445,11 +448,21 @@ def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_li
     return params
 
 
+def oracle_row(config: TrainConfig) -> bool:
+    """Whether the results carry "S2D, oracle perception (same policy)": with learned
+    perception and ``eval.oracle_row`` (with oracle perception it is the policy's row)."""
+    return config.eval.oracle_row and config.perception == "learned"
+
+
 def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=True,
                  perception=None) -> dict:
     """Policy rows per split plus baseline rows, as DESIGN.md §7 lays out; ``perception``:
-    the learned detector's parameters (None with oracle perception)."""
+    the learned detector's parameters (None with oracle perception). With
+    :func:`oracle_row`, ``results["oracle_perception"][split]``: the final policy on the
+    simulator's exact detections and grounding, same episodes and keys."""
     results: dict = {"baselines": {b: {} for b in BASELINES}}
+    if oracle_row(config):
+        results["oracle_perception"] = {}
     rollouts = {}
     for split in tqdm(list(config.eval.splits), desc="eval", disable=not progress):
         episodes = splits.make_split(split, config.eval.episodes, config.env)
@@ -461,6 +474,9 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
             jax.device_get(trainer.evaluate_rollout(bc_params, episodes, k, perception)[0]))
         for name, per_b in jax.device_get(trainer.evaluate_baselines(episodes, k)).items():
             results["baselines"][name][split] = summarize(per_b)
+        if oracle_row(config):
+            results["oracle_perception"][split] = summarize(
+                jax.device_get(trainer.evaluate_oracle(params, episodes, k)))
     return results, rollouts
 
 
@@ -487,6 +503,9 @@ def results_markdown(results: dict, config: TrainConfig) -> str:
         if split not in results:
             continue
         rows = [("S2D (BC+GRPO)", results[split])]
+        if split in results.get("oracle_perception", {}):
+            rows.append(("S2D, oracle perception (same policy)",
+                         results["oracle_perception"][split]))
         rows += [(b, results["baselines"][b].get(split, {})) for b in BASELINES]
         for name, r in rows:
             vals = " | ".join(f"{r.get(c, float('nan')):.1f}" for c in cols)

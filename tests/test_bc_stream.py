@@ -2,7 +2,8 @@
 trained to its STOP, ended slots restart, and the state checkpoints with its episodes.
 
 The smoke preset with oracle perception (no detector to compile), 16 slots, chunks of 12
-actions (its expert episodes take 8-25); the expectations come from one uninterrupted expert rollout of the same starts.
+actions (its expert episodes take 8-25); the expectations come from one uninterrupted
+expert rollout of the same starts.
 """
 
 import dataclasses

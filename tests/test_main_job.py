@@ -100,7 +100,14 @@ def test_smoke_results_are_what_the_configuration_implies(full_run, config):
     rows are known in advance from the episodes alone."""
     saved = full_run[1]
     splits = set(config.eval.splits)
-    assert splits == {"val_unseen"} and set(saved) == splits | {"baselines", "perception"}
+    assert splits == {"val_unseen"} and set(saved) == splits | {"baselines", "perception",
+                                                                 "oracle_perception"}
+    # The same policy on the simulator's exact detections (eval.oracle_row, on in smoke): a
+    # row per split, on the same episodes, and in the table beside the learned row.
+    assert config.eval.oracle_row and set(saved["oracle_perception"]) == splits
+    with open(os.path.join(full_run[0], "results.md")) as f:
+        table = f.read()
+    assert "| val_unseen | S2D, oracle perception (same policy) |" in table
     # The rows were measured with learned perception (every preset's default); the detector's
     # held-out quality travels with them.
     per = saved["perception"]
@@ -110,6 +117,7 @@ def test_smoke_results_are_what_the_configuration_implies(full_run, config):
     assert set(saved["baselines"]) == set(BASELINES)
     rows = [saved[s] for s in splits] + [saved["baselines"][b][s] for b in BASELINES
                                          for s in splits]
+    rows += [saved["oracle_perception"][s] for s in splits]
     assert all(set(saved["baselines"][b]) == splits for b in BASELINES)
     for row in rows:
         assert {"ne", "sr", "osr", "spl", "episodes"} <= set(row)
@@ -148,8 +156,8 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config, smo
     (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
         run(config, str(run_dir), progress=False, trainer=smoke_trainer)
-    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False, overlap=False,
-                  trainer=smoke_trainer)
+    resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False,
+                  overlap=False, trainer=smoke_trainer)
     assert resumed == results
     # the same compiled steps served both runs: none was traced twice
     assert smoke_trainer.traces["bc_step"] == smoke_trainer.traces["grpo_step"] == 1
@@ -270,3 +278,26 @@ def test_grpo_from_bc_reproduces_the_runs_grpo_and_evaluation(full_run, tmp_path
         assert rec["bc_eval"]["val_unseen"][k] == pytest.approx(
             results["baselines"]["bc"]["val_unseen"][k], abs=1e-3), k
     assert grpo_from_bc.main([run_dir, "--variant", "bad:reward.lam_x=1"]) == 2
+
+
+def test_oracle_row_is_the_policy_under_oracle_perception(full_run, config, smoke_trainer):
+    """The results' "S2D, oracle perception (same policy)" row: the run's final (GRPO)
+    parameters evaluated by a trainer built for ``perception=oracle``, which acts on the
+    simulator's exact proposals and Γ, give the row the learned-perception run wrote."""
+    from s2d_jax.envs.metrics import summarize
+    from s2d_jax.experiment import restore_trained, stage_keys
+    from s2d_jax.rl.train import make_train
+
+    run_dir, results = full_run
+    with open(os.path.join(run_dir, "config.json")) as f:
+        saved = json.load(f)
+    _, grpo = restore_trained(run_dir, saved, smoke_trainer, "grpo")
+    oracle = make_train(apply_overrides(config, {"perception": "oracle"}))
+    split = config.eval.splits[0]
+    episodes = env_splits.make_split(split, config.eval.episodes, config.env)
+    k = jax.random.fold_in(stage_keys(config.seed)[4], env_splits.SPLITS.index(split))
+    want = summarize(jax.device_get(oracle.evaluate(grpo.params, episodes, k)))
+    got = results["oracle_perception"][split]
+    for m in ("sr", "osr", "steps", "episodes"):
+        assert got[m] == want[m], (m, got, want)
+    assert got["ne"] == pytest.approx(want["ne"], abs=2e-3)

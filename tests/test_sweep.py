@@ -241,13 +241,28 @@ def test_sweep_definitions():
     assert len(set(fl.values())) == len(fl)
 
 
+def test_default_run_dirs_name_what_was_swept():
+    assert cli.default_run_dir("ladder", "full") == os.path.join("runs", "sweep-ladder-full")
+    # robust: named after its source (a main-job run, or a sweep's variant), not a preset
+    assert cli.default_run_dir("robust", None, "/tmp/runs/full_s2/", "full") == os.path.join(
+        "runs", "sweep-robust-full_s2")
+    assert cli.default_run_dir("robust", None, "runs/reward", "composite") == os.path.join(
+        "runs", "sweep-robust-reward-composite")
+
+
 def test_cli_rejects_bad_input(capsys):
     assert cli.main(["ladder", "--seeds", "0,0", "--preset", "smoke"]) == 2
     assert cli.main(["ladder", "--rows", "nosuch", "--preset", "smoke"]) == 2
-    assert cli.main(["robust", "--preset", "smoke"]) == 2
+    assert cli.main(["robust"]) == 2
     assert cli.main(["ladder", "--set", "grpo.group_size=0", "--preset", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "--seeds" in err and "nosuch" in err and "--source" in err and "group_size" in err
+    # robust takes the source's configuration and seeds: options that would be ignored are
+    # refused by name, before any work
+    for extra in (["--preset", "full"], ["--seeds", "2"], ["--set", "eval.episodes=8"]):
+        assert cli.main(["robust", "--source", "runs/nowhere"] + extra) == 2
+        err = capsys.readouterr().err
+        assert f"{extra[0]} does not apply" in err, err
     assert cli.parse_seeds("3") == [0, 1, 2] and cli.parse_seeds("4,7") == [4, 7]
 
 

@@ -4,9 +4,10 @@
 * h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: ``history_agg="mean"``, the
   uniform mean instead of α, or ``"none"``, no history term);
 * I_t = TopK(α, min(K_r, |B_t|)), near-ties going to the newer frame; the cached grounding
-  tuples Z_τ of those frames are serialised by ``build_prompt`` (its own structured vocabulary below) and
-  m_t = LMEnc(p^rag): a small transformer over the prompt tokens, pooled and projected to
-  d_h (``encoders.TextEncoder`` with ``out_dim=d_h``, module name ``lmenc``).
+  tuples Z_τ of those frames are serialised by ``build_prompt`` (its own structured
+  vocabulary below) and m_t = LMEnc(p^rag): a small transformer over the prompt tokens,
+  pooled and projected to d_h (``encoders.TextEncoder`` with ``out_dim=d_h``, module name
+  ``lmenc``).
 
 The grounding model is deterministic, so Γ(I_τ, L) and φ(b, D_τ) are evaluated when
 frame τ is observed and cached in the history buffer (``push_history``); applying them to

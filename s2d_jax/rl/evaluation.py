@@ -41,6 +41,9 @@ class Evaluation(NamedTuple):
     evaluate_baselines: Callable  # (episodes, key, noise=None) -> {baseline: {name: [B]}}
     # (agent, episodes, key, noise=None, perception=None) -> {name: [B]}
     evaluate_agent: Callable
+    # (params, episodes, key) -> {name: [B]}: the greedy policy on the simulator's exact
+    # proposals and grounding, whatever the configured perception
+    evaluate_oracle: Callable
 
 
 def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation:
@@ -91,4 +94,13 @@ def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation
         return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
                              perception=perception)
 
-    return Evaluation(evaluate, evaluate_rollout, evaluate_baselines, evaluate_agent)
+    def evaluate_oracle(params, episodes, key):
+        """``evaluate`` of the same parameters in the plain env: exact detections and Γ
+        from the simulator (the oracle perception). With learned perception this is the
+        gap its detector costs this very policy (#21's "gap to oracle perception"); the
+        policy was trained on the detector's outputs, not on these."""
+        return rollout_agent(rollout.policy_agent(policy, params, "greedy"), episodes, key,
+                             plain=True)[0]
+
+    return Evaluation(evaluate, evaluate_rollout, evaluate_baselines, evaluate_agent,
+                      evaluate_oracle)

@@ -62,6 +62,7 @@ class Trainer(NamedTuple):
     evaluate_rollout: Callable  # jitted (params, episodes, key, perception=None) -> (.., Rollout)
     evaluate_baselines: Callable  # jitted (episodes, key, noise=None) -> {baseline: {..}}
     evaluate_agent: Callable  # (agent, episodes, key, noise=None) -> {name: [B]}
+    evaluate_oracle: Callable  # jitted (params, episodes, key) -> {..}: exact perception
     reset_batch: Callable  # (key, episodes [B], noise=None) -> plain batched env state (sharded)
     env_for: Callable  # (perception) -> (env, reset_batch) the policy acts in (rl/perception.py)
     traces: TraceCounter  # traces of each jitted function above, by field name
@@ -136,5 +137,7 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
         evaluate=jit("evaluate", evaluation.evaluate),
         evaluate_rollout=jit("evaluate_rollout", evaluation.evaluate_rollout),
         evaluate_baselines=jit("evaluate_baselines", evaluation.evaluate_baselines),
-        evaluate_agent=evaluation.evaluate_agent, reset_batch=reset_batch, env_for=env_for,
+        evaluate_agent=evaluation.evaluate_agent,
+        evaluate_oracle=jit("evaluate_oracle", evaluation.evaluate_oracle),
+        reset_batch=reset_batch, env_for=env_for,
         traces=traces)
