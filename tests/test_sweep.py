@@ -347,3 +347,26 @@ def test_robust_source_of_a_main_job_run_dir(tmp_path, mode):
         json.dump(cfg_json, f)
     with pytest.raises(ValueError, match="no ckpt/detect"):
         robust.load_source(str(tmp_path / "bare"))
+
+
+def test_a_one_seed_report_shows_no_spread():
+    """A main-job source has one seed: the table prints its figures alone (no "± 0.0", a
+    sample std needs two seeds) and the header says so; two seeds print mean ± std, here
+    by hand: SR 60 and 64 -> mean 62.0, sample std sqrt(((60-62)^2 + (64-62)^2) / 1) = 2.8."""
+    from s2d_jax.configs import apply_overrides, preset
+    from s2d_jax.sweep import report
+
+    base = apply_overrides(preset("smoke"), {"eval.splits": "val_unseen"})
+    summary = lambda sr: {"val_unseen": {"ne": 40.0, "sr": sr, "osr": 70.0, "spl": 30.0,
+                                         "spl_clipped": 30.0, "ndtw": 50.0, "sdtw": 40.0}}
+    row = lambda per_seed: {"name": "clean", "label": "clean", "paper": {},
+                            "per_seed": per_seed}
+    one = report.sweep_record("robust", "Robustness of X", "n", base, [3],
+                              [row({"3": summary(62.5)})], 1.0, {"trained": "X"})
+    md = report.markdown(one)
+    assert "| clean | 40.0 | 62.5 | 70.0 | 30.0 | 30.0 |" in md, md
+    assert " ± " not in md and "one seed, so no spread is shown" in md
+    two = report.sweep_record("robust", "Robustness of X", "n", base, [0, 1],
+                              [row({"0": summary(60.0), "1": summary(64.0)})], 1.0,
+                              {"trained": "X"})
+    assert "| 62.0 ± 2.8 |" in report.markdown(two)

@@ -91,7 +91,9 @@ def _table(result: dict, split: str, first: str = "Variant") -> list[str]:
              "|---|" + "---|" * len(ms)]
     for r in result["rows"]:
         mean, std = r["mean"].get(split, {}), r["std"].get(split, {})
-        cells = [f"{mean[m]:.1f} ± {std[m]:.1f}" if m in mean else "–" for m in ms]
+        # One seed has no spread: its figure alone, not "± 0.0" (a sample std needs two).
+        spread = (lambda m: f" ± {std[m]:.1f}") if len(result["seeds"]) > 1 else (lambda m: "")
+        cells = [f"{mean[m]:.1f}{spread(m)}" if m in mean else "–" for m in ms]
         lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
     return lines
 
@@ -150,7 +152,10 @@ def markdown(result: dict) -> str:
     lines = [f"# {result['title']}", "",
              f"Benchmark: {result['env_preset']}-synth ({result['protocol']} protocol), "
              f"{_origin(result)}, seeds {result['seeds']}, "
-             f"{result['episodes']} episodes a split; mean ± std (sample) over seeds. NE in "
+             f"{result['episodes']} episodes a split; "
+             + ("mean ± std (sample) over seeds" if len(result["seeds"]) > 1
+                else "one seed, so no spread is shown")
+             + ". NE in "
              "metres; SR, OSR, SPL, SPLc in percent (SPL: OpenFly's unclipped formula; SPLc: "
              "Anderson et al.).", "", perception_line(result.get("perception", {})), "",
              f"## Ours: {head}", ""]
