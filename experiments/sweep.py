@@ -1,7 +1,8 @@
 """The paper's experiments as one-command sweeps, seeds vmapped inside one program a variant.
 
     python -m experiments.sweep ladder|loo|reward --preset P [--seeds 3] [--run-dir DIR]
-        [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--set key=value ...]
+        [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--workers N]
+        [--set key=value ...]
     python -m experiments.sweep robust --source RUN_DIR [--variant full] [--run-dir DIR]
         [--resume]   (the source's own configuration and seeds: no --preset, --seeds, --set)
 
@@ -78,6 +79,9 @@ def parse_args(argv=None):
                    "(plus the rows they start from)")
     p.add_argument("--chunk", type=int, default=0, help="members (variants x seeds) per "
                    "compiled call, to bound device memory (0: all at once)")
+    p.add_argument("--workers", type=int, default=1, help="ladder, loo, reward: run the "
+                   "sweep's independent jobs (a BC row with the GRPO rows that start from "
+                   "it) in this many processes at once, sharing the device (default 1)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--source", default=None, help="robust: the trained run directory")
     p.add_argument("--variant", default="full", help="robust: the variant of a sweep source")
@@ -99,11 +103,14 @@ def main(argv=None) -> int:
             if not sep:
                 raise ValueError(f"--set {item!r}: expected KEY=VALUE")
             overrides[key.strip()] = value.strip()
+        if args.workers < 1:
+            raise ValueError(f"--workers {args.workers}: expected at least 1")
         if args.kind == "robust":
             # The grid evaluates the source run as it was trained: its configuration and
             # seeds come from its directory, so these options would be silently ignored.
             given = [f for f, v in (("--preset", args.preset), ("--seeds", args.seeds),
-                                    ("--set", args.overrides)) if v]
+                                    ("--set", args.overrides),
+                                    ("--workers", args.workers > 1)) if v]
             if given:
                 raise ValueError(f"robust evaluates the source run's own configuration and "
                                  f"seeds; {', '.join(given)} does not apply")
@@ -120,6 +127,10 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.workers > 1:
+        # This process and its children share the device: none may take XLA's default
+        # 75 % of its memory (read when the backend starts, after this line).
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     if args.compile_cache:
         import jax
 
@@ -142,8 +153,9 @@ def main(argv=None) -> int:
             from s2d_jax.sweep.runner import run_sweep
 
             result = run_sweep(sweep, base, run_dir, seeds, args.resume, args.reuse,
-                               not args.no_progress, args.chunk, meta)
-    except ValueError as err:
+                               not args.no_progress, args.chunk, meta,
+                               workers=args.workers, compile_cache=args.compile_cache)
+    except (ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"{args.kind}: {len(result['rows'])} rows x {len(result['seeds'])} seeds in "

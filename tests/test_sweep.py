@@ -86,7 +86,8 @@ def test_tiny_sweep_writes_every_output(tiny):
     run_dir = tiny
     for f in ("sweep.json", "sweep.md", "config.json", "plots/sr_bars.png", "clip", "detect",
               "detect.json", "variants/bc.json", "variants/basic.json",
-              "variants/composite.json", "variants/bc/params", "variants/composite/params"):
+              "variants/composite.json", "variants/bc/params", "variants/composite/params",
+              "logs/bc+basic+composite.log"):  # --workers 2: the job's child process
         assert os.path.exists(os.path.join(run_dir, f)), f
     res = _json(os.path.join(run_dir, "sweep.json"))
     assert res["kind"] == "reward" and res["seeds"] == list(SEEDS)
@@ -102,7 +103,8 @@ def test_tiny_sweep_writes_every_output(tiny):
     md = open(os.path.join(run_dir, "sweep.md")).read()
     assert "a different, real-image benchmark" in md and "| Full composite |" in md
     assert "57.42" in md and " ± " in md and "Perception: learned" in md
-    # the detector was trained once, in the first unit (the BC row), and restored after
+    # the detector was trained once (by the parent process, before the job), and restored
+    # once by the job, in its first unit (the BC row)
     walls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["wall_s"]
              for n in ("bc", "basic")]
     assert "detect" in walls[0] and "detect" not in walls[1]
@@ -231,6 +233,12 @@ def test_sweep_definitions():
         V.Variant("x", "x", grpo=True, reward=(("lam_q", 0.0),))
     with pytest.raises(ValueError, match="earlier variant"):
         V.Sweep("s", "s", (V.Variant("a", "a", bc=False, bc_from="b"),))
+    # independent jobs (--workers): a BC row with the GRPO rows that start from it
+    assert ladder.jobs() == (("baseline",), ("semantic",), ("dta",), ("sparse",),
+                             ("loc", "full"))
+    assert loo.jobs() == (("full",), ("no_dta",), ("no_loc",), ("mean_history",))
+    assert V.SWEEPS["reward"].jobs() == (("bc", "basic", "semantic", "progress", "path",
+                                          "composite"),)
     # same computation, same fingerprint: the ladder's rows are the other sweeps' rows
     from s2d_jax.configs import preset
     from s2d_jax.sweep.runner import fingerprints
@@ -255,11 +263,13 @@ def test_cli_rejects_bad_input(capsys):
     assert cli.main(["ladder", "--rows", "nosuch", "--preset", "smoke"]) == 2
     assert cli.main(["robust"]) == 2
     assert cli.main(["ladder", "--set", "grpo.group_size=0", "--preset", "smoke"]) == 2
+    assert cli.main(["ladder", "--workers", "0", "--preset", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "--seeds" in err and "nosuch" in err and "--source" in err and "group_size" in err
     # robust takes the source's configuration and seeds: options that would be ignored are
     # refused by name, before any work
-    for extra in (["--preset", "full"], ["--seeds", "2"], ["--set", "eval.episodes=8"]):
+    for extra in (["--preset", "full"], ["--seeds", "2"], ["--set", "eval.episodes=8"],
+                  ["--workers", "2"]):
         assert cli.main(["robust", "--source", "runs/nowhere"] + extra) == 2
         err = capsys.readouterr().err
         assert f"{extra[0]} does not apply" in err, err

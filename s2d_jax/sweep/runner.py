@@ -31,6 +31,8 @@ import hashlib
 import json
 import os
 import shutil
+import subprocess
+import sys
 import time
 
 import jax
@@ -77,13 +79,18 @@ class Runner:
         self._programs: dict = {}
         self._clip = None
         self._det = None  # the detector (learned perception) once trained or restored
+        self._ran_in_jobs: set[str] = set()  # variants run_parallel's children trained
         vdir = os.path.join(run_dir, "variants")
         if not resume and os.path.isdir(vdir) and os.listdir(vdir):
             raise ValueError(f"run directory {run_dir} already holds finished variants; pass "
                              "--resume to continue it or choose another --run-dir")
         os.makedirs(vdir, exist_ok=True)
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
+        # Atomic, under a name of this process's own: the jobs of a parallel sweep
+        # (workers > 1) write the same file while the others may be reading it.
+        path = os.path.join(run_dir, "config.json")
+        with open(f"{path}.{os.getpid()}.tmp", "w") as f:
             json.dump(to_dict(base), f, indent=2, default=float)
+        os.replace(f"{path}.{os.getpid()}.tmp", path)
 
     # ------------------------------------------------------------------ storage
     def _json_path(self, name: str, root: str | None = None) -> str:
@@ -308,10 +315,7 @@ class Runner:
                    "traces": progs.traces.as_dict(), "compiles": dict(compiles)}
             self._write(v.name, rec)
             if self.progress:
-                sr = [rec["eval"][str(x)][cfg.eval.splits[-1]]["sr"] for x in self.seeds]
-                print(f"{v.name}: {cfg.eval.splits[-1]} SR {np.mean(sr):.1f} ± "
-                      f"{np.std(sr):.1f} over seeds {self.seeds} "
-                      f"({', '.join(f'{k} {t:.0f} s' for k, t in wall.items())})", flush=True)
+                print(summary_line(rec, cfg.eval.splits[-1]), flush=True)
 
     def units(self) -> list[list[Variant]]:
         """Variants in order, consecutive GRPO variants from one BC source grouped."""
@@ -325,6 +329,70 @@ class Runner:
                 out.append([v])
         return out
 
+    def pending_jobs(self) -> list[tuple[str, ...]]:
+        """The sweep's jobs (:meth:`Sweep.jobs`) with a variant neither finished here nor
+        reusable from a ``reuse`` directory (which this copies)."""
+        return [job for job in self.sweep.jobs()
+                if any(self.load(n) is None and self._try_reuse(n) is None for n in job)]
+
+    def run_parallel(self, workers: int, compile_cache: str | None = None) -> None:
+        """Run the pending jobs in child processes, at most ``workers`` at a time
+        (:mod:`s2d_jax.sweep.worker`), after training the frozen encoders here once: every
+        child restores them, so every row perceives through the same detector and is
+        rewarded by the same ψ as in a sequential run. Logs in ``logs/<rows>.log``."""
+        jobs = self.pending_jobs()
+        if not jobs:
+            return
+        self.detector()
+        if any(self.sweep.variant(n).grpo for job in jobs for n in job):
+            self.clip_params()
+        os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
+        # Children share the device: none may take XLA's default 75 % of its memory.
+        env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE=os.environ.get(
+            "XLA_PYTHON_CLIENT_PREALLOCATE", "false"))
+        seeds = ",".join(str(s) for s in self.seeds)
+        todo, running, failed = list(jobs), [], []
+        while todo or running:
+            while todo and len(running) < workers:
+                job = todo.pop(0)
+                rows = ",".join(job)
+                log = os.path.join(self.run_dir, "logs", f"{rows.replace(',', '+')}.log")
+                cmd = [sys.executable, "-m", "s2d_jax.sweep.worker", self.run_dir,
+                       self.sweep.kind, rows, seeds, "--chunk", str(self.chunk)]
+                if compile_cache:
+                    cmd += ["--compile-cache", compile_cache]
+                with open(log, "w") as f:
+                    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+                running.append((proc, job, log, time.perf_counter()))
+                if self.progress:
+                    print(f"job {rows}: started (log {log})", flush=True)
+            time.sleep(1.0)
+            for item in list(running):
+                proc, job, log, t0 = item
+                if proc.poll() is None:
+                    continue
+                running.remove(item)
+                if proc.returncode != 0:
+                    failed.append(log)
+                    if self.progress:
+                        print(f"job {','.join(job)}: exited {proc.returncode} (log {log})",
+                              flush=True)
+                    continue
+                self._ran_in_jobs.update(job)
+                if self.progress:
+                    print(f"job {','.join(job)}: finished in "
+                          f"{time.perf_counter() - t0:.0f} s", flush=True)
+                    for n in job:
+                        print(summary_line(self.load(n), self.base.eval.splits[-1]),
+                              flush=True)
+        if failed:
+            tails = []
+            for log in failed:
+                with open(log) as f:
+                    tails.append(f"{log}:\n{f.read()[-2000:]}")
+            raise RuntimeError(f"{len(failed)} sweep job(s) failed; their finished variants "
+                               "are kept (--resume continues): " + "\n".join(tails))
+
     def run(self) -> dict[str, dict]:
         records = {}
         for unit in self.units():
@@ -335,13 +403,21 @@ class Runner:
                     todo.append(v)
                 else:
                     records[v.name] = rec
-                    if self.progress:
+                    if self.progress and v.name not in self._ran_in_jobs:
                         print(f"{v.name}: finished earlier, not recomputed")
             if todo:
                 self.run_unit(todo)
                 for v in todo:
                     records[v.name] = self.load(v.name)
         return records
+
+
+def summary_line(rec: dict, split: str) -> str:
+    """``name: split SR mean ± std over seeds [...] (stage walls)`` of a variant record."""
+    sr = [rec["eval"][str(x)][split]["sr"] for x in rec["seeds"]]
+    walls = ", ".join(f"{k} {t:.0f} s" for k, t in rec["wall_s"].items())
+    return (f"{rec['name']}: {split} SR {np.mean(sr):.1f} ± {np.std(sr):.1f} over seeds "
+            f"{rec['seeds']} ({walls})")
 
 
 def perception_record(cfg: TrainConfig, run_dir: str) -> dict:
@@ -364,13 +440,19 @@ def perception_record(cfg: TrainConfig, run_dir: str) -> dict:
 
 def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
               resume: bool = False, reuse=(), progress: bool = True, chunk: int = 0,
-              meta: dict | None = None) -> dict:
+              meta: dict | None = None, workers: int = 1,
+              compile_cache: str | None = None) -> dict:
     """Run ``sweep`` (module docstring) and write its report; returns the sweep record.
-    ``meta`` (e.g. the preset's name and the command) is copied into ``sweep.json``."""
+    ``meta`` (e.g. the preset's name and the command) is copied into ``sweep.json``.
+    ``workers`` > 1 runs the sweep's jobs (:meth:`Sweep.jobs`) in that many child
+    processes at a time (:meth:`Runner.run_parallel`), ``compile_cache`` their persistent
+    XLA cache; the records are the ones a sequential run writes."""
     from s2d_jax.sweep import report
 
     t0 = time.perf_counter()
     runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk)
+    if workers > 1:
+        runner.run_parallel(workers, compile_cache)
     records = runner.run()
     rows = [report.row(v.name, v.label, dict(v.paper), records[v.name]) for v in sweep.variants]
     result = report.sweep_record(sweep.kind, sweep.title, sweep.note, base, runner.seeds, rows,
@@ -380,4 +462,5 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
     return result
 
 
-__all__ = ["run_sweep", "Runner", "fingerprints", "variant_config", "perception_record"]
+__all__ = ["run_sweep", "Runner", "fingerprints", "variant_config", "perception_record",
+           "summary_line"]

@@ -78,6 +78,21 @@ class Sweep:
         raise ValueError(f"sweep {self.kind!r} has no variant {name!r}; "
                          f"expected one of {[v.name for v in self.variants]}")
 
+    def jobs(self) -> tuple[tuple[str, ...], ...]:
+        """Independent units of work in order: each variant with its own BC, with the
+        variants that start from its BC parameters (``bc_from``) after it. No job reads
+        another's output, so ``--workers`` runs them in separate processes."""
+        owner: dict[str, int] = {}
+        out: list[list[str]] = []
+        for v in self.variants:
+            if v.bc:
+                owner[v.name] = len(out)
+                out.append([v.name])
+            else:
+                owner[v.name] = owner[v.bc_from]
+                out[owner[v.name]].append(v.name)
+        return tuple(tuple(j) for j in out)
+
     def select(self, names: tuple[str, ...]) -> "Sweep":
         """The sweep restricted to ``names`` plus the variants they start from."""
         want = set(names)

@@ -10,7 +10,7 @@ persistent compilation cache:
 1. ``reward/``: the reward sweep's rows "basic" and "composite" through the CLI — the BC
    policy "bc" (2 seeds in one vmapped BC program), then both GRPO variants side by side
    (2 variants × 2 seeds in one vmapped GRPO program), learned perception through the
-   sweep's own detector;
+   sweep's own detector; with ``--workers 2``, so that the job runs in a child process;
 2. ``robust/``: the robustness grid on its "composite" variant (one vmapped evaluation);
 3. ``reference.npz``: tests/scripts/sweep_reference.py, the seeds one by one.
 
@@ -38,7 +38,10 @@ ARGS = ["--preset", "smoke", "--seeds", str(SEEDS), "--no-progress"] + [
     a for kv in ("eval.splits=val_unseen", "eval.episodes=4", "bc.steps=2",
                  "grpo.iterations=2", "clip.steps=2", "detect.steps=2", "detect.batch=4",
                  "detect.episodes=4") for a in ("--set", kv)]
-REWARD = ["reward", "--rows", "basic,composite"]
+# --workers 2: the sweep's one job (BC "bc", then the GRPO rows that start from it) runs in
+# a child process (s2d_jax.sweep.worker) after this one trains the frozen encoders, so the
+# tests that compare its records with the seeds run one by one check that path too.
+REWARD = ["reward", "--rows", "basic,composite", "--workers", "2"]
 
 
 def main(out: str, cache: str) -> None:

@@ -1,0 +1,55 @@
+"""One job of a training sweep in its own process (``run_sweep(..., workers=N)``).
+
+    python -m s2d_jax.sweep.worker RUN_DIR KIND ROWS SEEDS [--chunk K] [--compile-cache DIR]
+
+The parent (:func:`s2d_jax.sweep.runner.run_sweep`) has written the sweep's configuration
+to ``RUN_DIR/config.json`` and trained the frozen encoders into ``clip/`` and ``detect/``;
+this process restores them, trains and evaluates the variants ``ROWS`` (comma-separated:
+one job of :meth:`Sweep.jobs`, a BC variant and the GRPO variants that start from it) for
+the seeds ``SEEDS`` (comma-separated) and writes their records as the sequential runner
+does. It writes no report: the parent does, once every job has finished.
+
+Why processes: a sweep row at the GPU presets is bound by its sequential time steps, not
+by its batch, so one row leaves most of the card idle; the rows of the ladder and the
+leave-one-out sweep are different programs (their switches are static) and cannot share
+one ``vmap``, but separate processes can share the card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m s2d_jax.sweep.worker")
+    p.add_argument("run_dir")
+    p.add_argument("kind")
+    p.add_argument("rows")
+    p.add_argument("seeds")
+    p.add_argument("--chunk", type=int, default=0)
+    p.add_argument("--compile-cache", default=None)
+    args = p.parse_args(argv)
+
+    from s2d_jax.configs import from_dict
+    from s2d_jax.sweep.runner import Runner
+    from s2d_jax.sweep.variants import SWEEPS
+
+    if args.compile_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    with open(os.path.join(args.run_dir, "config.json")) as f:
+        base = from_dict(json.load(f))
+    sweep = SWEEPS[args.kind].select(tuple(args.rows.split(",")))
+    seeds = [int(s) for s in args.seeds.split(",")]
+    Runner(sweep, base, args.run_dir, seeds, resume=True, progress=False,
+           chunk=args.chunk).run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
