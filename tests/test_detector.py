@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from s2d_jax import configs
-from s2d_jax.configs import DetectConfig, NoiseParams
 from s2d_jax import interface as semantics
+from s2d_jax.configs import DetectConfig, NoiseParams
 from s2d_jax.envs import camera, perception, splits
 from s2d_jax.models import detector as det
 from s2d_jax.rl import detect, detect_eval

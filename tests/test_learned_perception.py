@@ -34,11 +34,12 @@ def episodes():
     return splits.make_split("val_unseen", 8, ENV_CFG)
 
 
-def _obs_pair(params, eps_a, eps_b, noise=NoiseParams()):
+def _obs_pair(params, eps_a, eps_b, noise=None):
     """Observations (reset, then one forward step) of two episode batches from the same
     keys, in learned and in oracle mode: {mode: (obs_a, obs_b)}."""
     plain = NavEnv(ENV_CFG)
     learned = PerceptionEnv(plain, params, DCFG, PCFG)
+    noise = NoiseParams() if noise is None else noise
     n = eps_a.start_pose.shape[0]
     keys = jax.random.split(jax.random.PRNGKey(3), n)
     noise_b = jax.tree.map(lambda x: jnp.full((n,), x, jnp.float32), noise)
@@ -47,7 +48,7 @@ def _obs_pair(params, eps_a, eps_b, noise=NoiseParams()):
     def both(eps_a, eps_b):
         out = {}
         for name, env in (("learned", learned), ("oracle", plain)):
-            def run(eps):
+            def run(eps, env=env):
                 s0 = jax.vmap(env.reset)(keys, eps, noise_b)
                 s1 = jax.vmap(env.step)(s0, jnp.ones((n,), jnp.int32))
                 return s0.obs, s1.obs

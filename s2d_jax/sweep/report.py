@@ -92,8 +92,9 @@ def _table(result: dict, split: str, first: str = "Variant") -> list[str]:
     for r in result["rows"]:
         mean, std = r["mean"].get(split, {}), r["std"].get(split, {})
         # One seed has no spread: its figure alone, not "± 0.0" (a sample std needs two).
-        spread = (lambda m: f" ± {std[m]:.1f}") if len(result["seeds"]) > 1 else (lambda m: "")
-        cells = [f"{mean[m]:.1f}{spread(m)}" if m in mean else "–" for m in ms]
+        many = len(result["seeds"]) > 1
+        cells = [f"{mean[m]:.1f}" + (f" ± {std[m]:.1f}" if many else "") if m in mean else "–"
+                 for m in ms]
         lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
     return lines
 

@@ -45,9 +45,9 @@ REWARD = ["reward", "--rows", "basic,composite", "--workers", "2"]
 
 
 def main(out: str, cache: str) -> None:
-    from experiments import sweep as cli
-
     import sweep_reference
+
+    from experiments import sweep as cli
 
     reward, robust = os.path.join(out, "reward"), os.path.join(out, "robust")
     argv = REWARD + ["--run-dir", reward] + ARGS
