@@ -653,12 +653,17 @@ _PRESETS: dict[str, TrainConfig] = {
     # against 0.87-1.00 s for 16 fresh episodes over a 40-step horizon, so 700 streamed
     # steps (1.4x the updates) cost about 70 % of the earlier 500, and the time saved trains
     # the detector 1,200 steps instead of 300 (held-out AP@0.5 0.12 at 300 steps, 0.33 at
-    # 1,500; docs/RESULTS.md). GRPO runs 16 iterations.
+    # 1,500; docs/RESULTS.md). GRPO runs 16 iterations. BC weighs the steps where the
+    # expert's action changes 3.2 times (inflection weighting, VLN-CE's value): on machine D
+    # over seeds 0-2, BC alone gained 4.5 points of three-split SR (12.5 -> 17.0 %) and
+    # val_unseen SR after GRPO went from 15.1 to 22.9 % (docs/RESULTS.md, "Inflection
+    # weighting"). DAgger mixing (0.3, from the start or from update 350) lost 6-8 points.
     "quick": TrainConfig(
         env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
         clip=ClipConfig(steps=150, batch=64),
         detect=DetectConfig(steps=1200, batch=32, episodes=64),  # episodes = eval.episodes
-        bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored"),
+        bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored",
+                    inflection_weight=3.2),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40, eval_every=4),
         eval=EvalConfig(episodes=64),
