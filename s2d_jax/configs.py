@@ -657,7 +657,8 @@ _PRESETS: dict[str, TrainConfig] = {
     # expert's action changes 3.2 times (inflection weighting, VLN-CE's value): on machine D
     # over seeds 0-2, BC alone gained 4.5 points of three-split SR (12.5 -> 17.0 %) and
     # val_unseen SR after GRPO went from 15.1 to 22.9 % (docs/RESULTS.md, "Inflection
-    # weighting"). DAgger mixing (0.3, from the start or from update 350) lost 6-8 points.
+    # weighting"). DAgger mixing (0.3, from the start or from update 350; seed 0, weight 1)
+    # cost BC 6-8 points of val_unseen SR.
     "quick": TrainConfig(
         env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
         clip=ClipConfig(steps=150, batch=64),
