@@ -127,15 +127,10 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if args.workers > 1:
-        # This process and its children share the device: none may take XLA's default
-        # 75 % of its memory (read when the backend starts, after this line).
-        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     if args.compile_cache:
-        import jax
+        from s2d_jax.sweep.runner import use_compile_cache
 
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        use_compile_cache(args.compile_cache)
     run_dir = args.run_dir or default_run_dir(args.kind, args.preset, args.source, args.variant)
     meta = {"command": " ".join(["python -m experiments.sweep"] + list(argv or sys.argv[1:]))}
     if sweep is not None:

@@ -343,13 +343,14 @@ class Runner:
         jobs = self.pending_jobs()
         if not jobs:
             return
+        # This process and its children share the device: none may take XLA's default 75 %
+        # of its memory. Set before this process's backend starts (the encoders below) and
+        # inherited by the children; a value the caller chose stays.
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         self.detector()
         if any(self.sweep.variant(n).grpo for job in jobs for n in job):
             self.clip_params()
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
-        # Children share the device: none may take XLA's default 75 % of its memory.
-        env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE=os.environ.get(
-            "XLA_PYTHON_CLIENT_PREALLOCATE", "false"))
         seeds = ",".join(str(s) for s in self.seeds)
         todo, running, failed = list(jobs), [], []
         while todo or running:
@@ -362,7 +363,7 @@ class Runner:
                 if compile_cache:
                     cmd += ["--compile-cache", compile_cache]
                 with open(log, "w") as f:
-                    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+                    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
                 running.append((proc, job, log, time.perf_counter()))
                 if self.progress:
                     print(f"job {rows}: started (log {log})", flush=True)
@@ -410,6 +411,13 @@ class Runner:
                 for v in todo:
                     records[v.name] = self.load(v.name)
         return records
+
+
+def use_compile_cache(path: str) -> None:
+    """Persistent XLA compilation cache in ``path`` (``--compile-cache``: a resumed sweep,
+    or a ``--workers`` job compiling a program another process compiled, loads it)."""
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def summary_line(rec: dict, split: str) -> str:
@@ -463,4 +471,4 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
 
 
 __all__ = ["run_sweep", "Runner", "fingerprints", "variant_config", "perception_record",
-           "summary_line"]
+           "summary_line", "use_compile_cache"]

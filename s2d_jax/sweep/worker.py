@@ -34,14 +34,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from s2d_jax.configs import from_dict
-    from s2d_jax.sweep.runner import Runner
+    from s2d_jax.sweep.runner import Runner, use_compile_cache
     from s2d_jax.sweep.variants import SWEEPS
 
     if args.compile_cache:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        use_compile_cache(args.compile_cache)
     with open(os.path.join(args.run_dir, "config.json")) as f:
         base = from_dict(json.load(f))
     sweep = SWEEPS[args.kind].select(tuple(args.rows.split(",")))
