@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -286,6 +287,101 @@ def test_map_chunks_pads_to_one_shape():
     out = P.map_chunks(fn, 5, 2, jnp.arange(5.0))
     np.testing.assert_array_equal(out["y"], np.arange(5.0) * 2)
     assert set(shapes) == {(2,)}
+
+
+def test_map_chunks_fitting_halves_the_chunk_on_device_oom():
+    oom = jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to "
+                                     "allocate 140.36GiB")
+    sizes, shrinks = [], []
+
+    def fn(x):  # a "device" that holds two members a call
+        sizes.append(x.shape[0])
+        if x.shape[0] > 2:
+            raise oom
+        return {"y": x + 1}
+
+    out, used = P.map_chunks_fitting(fn, 5, 0, jnp.arange(5.0),
+                                     on_shrink=lambda n, e: shrinks.append(n))
+    # 5 members fail, ceil(5/2) = 3 fail, ceil(3/2) = 2 run: chunks [0,1] [2,3] [4,pad]
+    assert sizes == [5, 3, 2, 2, 2] and shrinks == [3, 2] and used == 2
+    np.testing.assert_array_equal(out["y"], [1.0, 2.0, 3.0, 4.0, 5.0])
+    # an explicit chunk that fits is kept; one member that does not fit, and any other
+    # error, are raised as they are
+    sizes.clear()
+    assert P.map_chunks_fitting(fn, 5, 2, jnp.arange(5.0))[1] == 2 and sizes == [2, 2, 2]
+
+    def never(x):
+        raise oom
+
+    with pytest.raises(jax.errors.JaxRuntimeError, match="RESOURCE_EXHAUSTED"):
+        P.map_chunks_fitting(never, 4, 0, jnp.arange(4.0))
+
+    def broken(x):
+        sizes.append(-1)
+        raise jax.errors.JaxRuntimeError("INTERNAL: something else")
+
+    sizes.clear()
+    with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
+        P.map_chunks_fitting(broken, 4, 0, jnp.arange(4.0))
+    assert sizes == [-1]  # not retried
+
+
+# A stand-in for the worker process: it "allocates" by creating a file in DEV, waits, and
+# runs out of memory if more than CAP jobs hold memory then (the XLA error's words), else
+# writes the variant's record as a worker does.
+_FAKE_WORKER = """
+import json, os, sys, time
+run_dir, name, fp, dev, cap = sys.argv[1:6]
+os.makedirs(dev, exist_ok=True)
+mine = os.path.join(dev, name)
+open(mine, "w").close()
+time.sleep(1.0)
+held = len(os.listdir(dev))
+time.sleep(0.5)
+os.remove(mine)
+if held > int(cap):
+    print("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 17.05GiB")
+    sys.exit(1)
+with open(os.path.join(run_dir, "variants", name + ".json"), "w") as f:
+    json.dump({"fingerprint": fp, "eval": {}}, f)
+print("done")
+"""
+
+
+def _fake_runner(tmp_path, cap):
+    from s2d_jax.configs import apply_overrides, preset
+    from s2d_jax.sweep.runner import Runner
+
+    class FakeRunner(Runner):
+        def worker_command(self, job, compile_cache):
+            (name,) = job
+            return [sys.executable, "-c", _FAKE_WORKER, self.run_dir, name, self.fp[name],
+                    str(tmp_path / "dev"), str(cap)]
+
+    base = apply_overrides(preset("smoke"), {"perception": "oracle"})  # no encoders to train
+    sweep = V.SWEEPS["ladder"].select(("baseline", "semantic", "dta"))
+    return FakeRunner(sweep, base, str(tmp_path / "run"), [0], resume=True, progress=False)
+
+
+def test_run_parallel_queues_out_of_memory_jobs_again_with_fewer_at_once(tmp_path, capsys):
+    runner = _fake_runner(tmp_path, cap=1)
+    runner.run_parallel(workers=3)
+    # three started together on a device that holds one: all three ran out, the limit
+    # went 3 -> 1, and each then ran alone
+    for name in ("baseline", "semantic", "dta"):
+        assert runner.load(name) is not None
+        log = (tmp_path / "run" / "logs" / f"{name}.log").read_text()
+        assert log.count("RESOURCE_EXHAUSTED") == 1 and log.endswith("done\n"), log
+    assert "at most 1 job(s) at once" in capsys.readouterr().out
+    assert runner.pending_jobs() == []
+
+
+def test_run_parallel_fails_a_job_that_runs_out_of_memory_alone(tmp_path):
+    runner = _fake_runner(tmp_path, cap=0)
+    with pytest.raises(RuntimeError, match="3 sweep job"):
+        runner.run_parallel(workers=2)
+    log = (tmp_path / "run" / "logs" / "baseline.log").read_text()
+    assert log.count("RESOURCE_EXHAUSTED") == 2  # beside another, then alone
 
 
 def test_reuse_copies_the_same_computation_and_resume_refuses_another(tmp_path):

@@ -163,6 +163,33 @@ def map_chunks(fn: Callable, n: int, chunk: int, *trees):
     return jax.tree.map(lambda *x: np.concatenate(x), *outs)
 
 
+def is_device_oom(err: BaseException) -> bool:
+    """Whether ``err`` is XLA running out of device memory. On a GPU it surfaces at the
+    first host read of a result (``float(...)``, ``device_get``), not at the call."""
+    return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)
+
+
+def map_chunks_fitting(fn: Callable, n: int, chunk: int, *trees, on_shrink=None):
+    """:func:`map_chunks`, halving the chunk (``chunk`` 0: all ``n`` members) each time a
+    call runs out of device memory, down to one member a call, which re-raises.
+
+    Measured need (one H100, `full` preset): the reward sweep's 15 GRPO members in one
+    call asked for a 140 GiB buffer. A retry recomputes every chunk from the start
+    (results are identical: member m's computation does not depend on its chunk) and
+    compiles one program for the new chunk shape. Returns (outputs, chunk used)."""
+    size = chunk if 0 < chunk < n else n
+    while True:
+        try:
+            # Wait here: an asynchronous failure must surface inside this try.
+            return jax.block_until_ready(map_chunks(fn, n, size, *trees)), size
+        except jax.errors.JaxRuntimeError as err:
+            if not is_device_oom(err) or size <= 1:
+                raise
+            size = (size + 1) // 2
+            if on_shrink is not None:
+                on_shrink(size, err)
+
+
 def knobs_for(trainer: Trainer, rewards: Sequence[dict]) -> GRPOKnobs:
     """[N] GRPO knobs: the trainer's configured knobs with each member's reward overrides."""
     base = trainer.grpo_knobs

@@ -217,19 +217,32 @@ class Runner:
         detector lives, the seed whose detect key trained it and its held-out quality."""
         return perception_record(self.base, self.run_dir)
 
-    def evaluate(self, progs: P.Programs, params, cfg: TrainConfig, reps: int = 1) -> list:
+    def _shrunk(self, what: str, used: dict):
+        """``map_chunks_fitting``'s callback: note the smaller chunk (kept in the record)."""
+        def note(size, err):
+            used[what] = size
+            print(f"{what}: out of device memory; retrying {size} members a call "
+                  f"({str(err).splitlines()[0][:160]})", flush=True)
+        return note
+
+    def evaluate(self, progs: P.Programs, params, cfg: TrainConfig, reps: int = 1,
+                 used: dict | None = None) -> list:
         """Per member (reps × seeds, member-major) {split: summary} of the greedy policy.
 
         Members go through the evaluation in calls of one seed list each (or ``--chunk``
-        members): a GRPO group then reuses the program its BC row compiled."""
+        members, fewer where the device runs out of memory: ``used["eval"]``): a GRPO group
+        then reuses the program its BC row compiled."""
+        used = {} if used is None else used
         out = [{} for _ in range(reps * len(self.seeds))]
         k_eval = P.tile(P.seed_keys(self.seeds, "eval"), reps)
         det = self.detector()
         for split in cfg.eval.splits:
             episodes = splits.make_split(split, cfg.eval.episodes, cfg.env)
             keys = P.fold(k_eval, splits.SPLITS.index(split))
-            per = P.map_chunks(lambda p, k, e=episodes: progs.evaluate(p, e, k, det), len(out),
-                               self.chunk or len(self.seeds), params, keys)
+            per, used["eval"] = P.map_chunks_fitting(
+                lambda p, k, e=episodes: progs.evaluate(p, e, k, det), len(out),
+                used.get("eval", self.chunk or len(self.seeds)), params, keys,
+                on_shrink=self._shrunk("eval", used))
             per = jax.device_get(per)
             for n in range(len(out)):
                 out[n][split] = summarize(jax.tree.map(lambda x, n=n: x[n], per))
@@ -244,8 +257,12 @@ class Runner:
                                     cfg.bc.steps, f"{desc} bc", self.progress, show="bc/loss")
         return state.params, curves
 
-    def train_grpo(self, progs: P.Programs, cfg: TrainConfig, bc_params, rewards, desc: str):
-        """GRPO for members (reward r, seed s), r-major: [R·S] params and curves."""
+    def train_grpo(self, progs: P.Programs, cfg: TrainConfig, bc_params, rewards, desc: str,
+                   used: dict | None = None):
+        """GRPO for members (reward r, seed s), r-major: [R·S] params and curves. Members
+        train ``--chunk`` at a time (0: all), fewer where the device runs out of memory
+        (the chunk that ran: ``used["grpo"]``)."""
+        used = {} if used is None else used
         reps = len(rewards)
         knobs = P.knobs_for(progs.trainer, [r for r in rewards for _ in self.seeds])
         k_grpo = P.tile(P.seed_keys(self.seeds, "grpo"), reps)
@@ -258,8 +275,10 @@ class Runner:
                                         show="train/return")
             return state.params, curves
 
-        return P.map_chunks(train, reps * len(self.seeds), self.chunk,
-                            P.tile(bc_params, reps), k_grpo, knobs)
+        out, used["grpo"] = P.map_chunks_fitting(
+            train, reps * len(self.seeds), self.chunk, P.tile(bc_params, reps), k_grpo,
+            knobs, on_shrink=self._shrunk("grpo", used))
+        return out
 
     def run_unit(self, unit: list[Variant]) -> None:
         """Train, evaluate and record one unit (a variant, or a GRPO group)."""
@@ -267,7 +286,7 @@ class Runner:
         cfg = variant_config(self.base, v0)
         progs = self.programs(cfg)
         desc = v0.name if len(unit) == 1 else "+".join(v.name for v in unit)
-        wall, curves = {}, {}
+        wall, curves, chunks = {}, {}, {}
         with count_compiles() as compiles:
             if self._det is None and self.base.perception == "learned":
                 t0 = time.perf_counter()
@@ -288,12 +307,12 @@ class Runner:
                     wall["clip"] = time.perf_counter() - t1
                     t1 = time.perf_counter()
                 params, curves["grpo"] = self.train_grpo(
-                    progs, cfg, bc_params, [dict(v.reward) for v in unit], desc)
+                    progs, cfg, bc_params, [dict(v.reward) for v in unit], desc, chunks)
                 jax.block_until_ready(params)
                 wall["grpo"] = time.perf_counter() - t1
                 reps = len(unit)
             t2 = time.perf_counter()
-            evals = self.evaluate(progs, params, cfg, reps)
+            evals = self.evaluate(progs, params, cfg, reps, chunks)
             wall["eval"] = time.perf_counter() - t2
         s = len(self.seeds)
         for r, v in enumerate(unit):
@@ -312,6 +331,7 @@ class Runner:
                                    .tolist() for k, c in cs.items()}
                               for st, cs in curves.items()},
                    "wall_s": {k: round(t, 2) for k, t in wall.items()},
+                   "chunk": chunks,  # members a call that ran, per stage (memory)
                    "traces": progs.traces.as_dict(), "compiles": dict(compiles)}
             self._write(v.name, rec)
             if self.progress:
@@ -335,11 +355,22 @@ class Runner:
         return [job for job in self.sweep.jobs()
                 if any(self.load(n) is None and self._try_reuse(n) is None for n in job)]
 
+    def worker_command(self, job: tuple[str, ...], compile_cache: str | None) -> list[str]:
+        """The child process that runs ``job`` (:mod:`s2d_jax.sweep.worker`)."""
+        cmd = [sys.executable, "-m", "s2d_jax.sweep.worker", self.run_dir, self.sweep.kind,
+               ",".join(job), ",".join(str(s) for s in self.seeds), "--chunk", str(self.chunk)]
+        return cmd + (["--compile-cache", compile_cache] if compile_cache else [])
+
     def run_parallel(self, workers: int, compile_cache: str | None = None) -> None:
         """Run the pending jobs in child processes, at most ``workers`` at a time
         (:mod:`s2d_jax.sweep.worker`), after training the frozen encoders here once: every
         child restores them, so every row perceives through the same detector and is
-        rewarded by the same ψ as in a sequential run. Logs in ``logs/<rows>.log``."""
+        rewarded by the same ψ as in a sequential run. Logs in ``logs/<rows>.log``.
+
+        A job that runs out of device memory while another job shared the device goes back
+        to the queue, and the number of jobs at once halves (down to one): on one H100 at the
+        `full` preset, each BC row of three seeds held 20-33 GB, and eight at once ran out
+        (docs/PERFORMANCE.md). A job that runs out of memory alone fails."""
         jobs = self.pending_jobs()
         if not jobs:
             return
@@ -351,41 +382,52 @@ class Runner:
         if any(self.sweep.variant(n).grpo for job in jobs for n in job):
             self.clip_params()
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
-        seeds = ",".join(str(s) for s in self.seeds)
-        todo, running, failed = list(jobs), [], []
+        todo, running, failed, limit = list(jobs), [], [], workers
         while todo or running:
-            while todo and len(running) < workers:
+            while todo and len(running) < limit:
                 job = todo.pop(0)
                 rows = ",".join(job)
                 log = os.path.join(self.run_dir, "logs", f"{rows.replace(',', '+')}.log")
-                cmd = [sys.executable, "-m", "s2d_jax.sweep.worker", self.run_dir,
-                       self.sweep.kind, rows, seeds, "--chunk", str(self.chunk)]
-                if compile_cache:
-                    cmd += ["--compile-cache", compile_cache]
-                with open(log, "w") as f:
-                    proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
-                running.append((proc, job, log, time.perf_counter()))
+                # Appended: a retry keeps the failure before it; read from ``start`` on.
+                start = os.path.getsize(log) if os.path.exists(log) else 0
+                with open(log, "a") as f:
+                    proc = subprocess.Popen(self.worker_command(job, compile_cache),
+                                            stdout=f, stderr=subprocess.STDOUT)
+                for other in running:  # each now shares the device with another
+                    other["beside"] = True
+                running.append({"proc": proc, "job": job, "log": log, "start": start,
+                                "t0": time.perf_counter(), "beside": bool(running)})
                 if self.progress:
                     print(f"job {rows}: started (log {log})", flush=True)
             time.sleep(1.0)
-            for item in list(running):
-                proc, job, log, t0 = item
-                if proc.poll() is None:
-                    continue
+            ended = [item for item in running if item["proc"].poll() is not None]
+            oom = []
+            for item in ended:
                 running.remove(item)
-                if proc.returncode != 0:
+                job, log, code = item["job"], item["log"], item["proc"].returncode
+                rows = ",".join(job)
+                if code == 0:
+                    self._ran_in_jobs.update(job)
+                    if self.progress:
+                        print(f"job {rows}: finished in "
+                              f"{time.perf_counter() - item['t0']:.0f} s", flush=True)
+                        for n in job:
+                            print(summary_line(self.load(n), self.base.eval.splits[-1]),
+                                  flush=True)
+                elif item["beside"] and _log_says_oom(log, item["start"]):
+                    oom.append(job)
+                else:
                     failed.append(log)
                     if self.progress:
-                        print(f"job {','.join(job)}: exited {proc.returncode} (log {log})",
-                              flush=True)
-                    continue
-                self._ran_in_jobs.update(job)
-                if self.progress:
-                    print(f"job {','.join(job)}: finished in "
-                          f"{time.perf_counter() - t0:.0f} s", flush=True)
-                    for n in job:
-                        print(summary_line(self.load(n), self.base.eval.splits[-1]),
-                              flush=True)
+                        print(f"job {rows}: exited {code} (log {log})", flush=True)
+            if oom:
+                # Once per poll: jobs that start together run out together. A job queued
+                # again runs alone at the latest once the limit reaches one.
+                limit = max(1, limit // 2)
+                todo = oom + todo
+                print(f"job(s) {'; '.join(','.join(j) for j in oom)}: out of device memory "
+                      f"beside others; queued again, at most {limit} job(s) at once",
+                      flush=True)
         if failed:
             tails = []
             for log in failed:
@@ -411,6 +453,13 @@ class Runner:
                 for v in todo:
                     records[v.name] = self.load(v.name)
         return records
+
+
+def _log_says_oom(log: str, start: int) -> bool:
+    """Whether a job's log, from byte ``start`` on, holds XLA's out-of-memory error."""
+    with open(log, "rb") as f:
+        f.seek(start)
+        return b"RESOURCE_EXHAUSTED" in f.read()
 
 
 def use_compile_cache(path: str) -> None:

@@ -9,10 +9,12 @@ one job of :meth:`Sweep.jobs`, a BC variant and the GRPO variants that start fro
 the seeds ``SEEDS`` (comma-separated) and writes their records as the sequential runner
 does. It writes no report: the parent does, once every job has finished.
 
-Why processes: a sweep row at the GPU presets is bound by its sequential time steps, not
-by its batch, so one row leaves most of the card idle; the rows of the ladder and the
-leave-one-out sweep are different programs (their switches are static) and cannot share
-one ``vmap``, but separate processes can share the card.
+Why processes: the rows of the ladder and the leave-one-out sweep are different programs
+(their switches are static) and cannot share one ``vmap``, but separate processes can share
+a card where one row leaves it idle. That holds for small rows; at the `full` preset with
+three seeds one BC row alone kept an H100 97 % busy and held 20-33 GB, so rows side by
+side gain little there and eight at once ran out of memory (docs/PERFORMANCE.md, "Sweep
+rows side by side"). The parent queues a job that ran out of memory beside others again.
 """
 
 from __future__ import annotations
