@@ -88,7 +88,8 @@ def test_tiny_sweep_writes_every_output(tiny):
     for f in ("sweep.json", "sweep.md", "config.json", "plots/sr_bars.png", "clip", "detect",
               "detect.json", "variants/bc.json", "variants/basic.json",
               "variants/composite.json", "variants/bc/params", "variants/composite/params",
-              "logs/bc+basic+composite.log"):  # --workers 2: the job's child process
+              "logs/bc+basic+composite.log",  # --workers 2: the job's child process
+              "logs/encoder_detect.log", "logs/encoder_clip.log"):  # and the encoders
         assert os.path.exists(os.path.join(run_dir, f)), f
     res = _json(os.path.join(run_dir, "sweep.json"))
     assert res["kind"] == "reward" and res["seeds"] == list(SEEDS)
@@ -104,7 +105,7 @@ def test_tiny_sweep_writes_every_output(tiny):
     md = open(os.path.join(run_dir, "sweep.md")).read()
     assert "a different, real-image benchmark" in md and "| Full composite |" in md
     assert "57.42" in md and " ± " in md and "Perception: learned" in md
-    # the detector was trained once (by the parent process, before the job), and restored
+    # the detector was trained once (by its own child process, before the job), and restored
     # once by the job, in its first unit (the BC row)
     walls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["wall_s"]
              for n in ("bc", "basic")]

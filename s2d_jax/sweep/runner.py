@@ -355,6 +355,29 @@ class Runner:
         return [job for job in self.sweep.jobs()
                 if any(self.load(n) is None and self._try_reuse(n) is None for n in job)]
 
+    def _train_encoders_apart(self, need_clip: bool, compile_cache: str | None) -> None:
+        """Train the missing frozen encoders in child processes, the two side by side: a
+        device's memory, once taken, stays with the process that took it (XLA's
+        allocator), so this process never touches the device and the jobs get it all."""
+        todo = [w for w, need, name in (("detect", self.base.perception == "learned",
+                                         "detect"), ("clip", need_clip, "clip"))
+                if need and not os.path.isdir(os.path.join(self.run_dir, name))]
+        procs = []
+        for what in todo:
+            log = os.path.join(self.run_dir, "logs", f"encoder_{what}.log")
+            cmd = self.worker_command((), compile_cache) + ["--encoder", what]
+            with open(log, "w") as f:
+                procs.append((what, log, subprocess.Popen(cmd, stdout=f,
+                                                          stderr=subprocess.STDOUT)))
+            if self.progress:
+                print(f"{what}: training the frozen encoder in a child process (log {log})",
+                      flush=True)
+        for what, log, proc in procs:
+            if proc.wait() != 0:
+                with open(log) as f:
+                    raise RuntimeError(f"training the frozen {what} encoder failed:\n"
+                                       f"{log}:\n{f.read()[-2000:]}")
+
     def worker_command(self, job: tuple[str, ...], compile_cache: str | None) -> list[str]:
         """The child process that runs ``job`` (:mod:`s2d_jax.sweep.worker`)."""
         cmd = [sys.executable, "-m", "s2d_jax.sweep.worker", self.run_dir, self.sweep.kind,
@@ -363,8 +386,8 @@ class Runner:
 
     def run_parallel(self, workers: int, compile_cache: str | None = None) -> None:
         """Run the pending jobs in child processes, at most ``workers`` at a time
-        (:mod:`s2d_jax.sweep.worker`), after training the frozen encoders here once: every
-        child restores them, so every row perceives through the same detector and is
+        (:mod:`s2d_jax.sweep.worker`), after training the frozen encoders once (in children
+        too): every job restores them, so every row perceives through the same detector and is
         rewarded by the same ψ as in a sequential run. Logs in ``logs/<rows>.log``.
 
         A job that runs out of device memory while another job shared the device goes back
@@ -378,10 +401,9 @@ class Runner:
         # of its memory. Set before this process's backend starts (the encoders below) and
         # inherited by the children; a value the caller chose stays.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-        self.detector()
-        if any(self.sweep.variant(n).grpo for job in jobs for n in job):
-            self.clip_params()
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
+        self._train_encoders_apart(
+            any(self.sweep.variant(n).grpo for job in jobs for n in job), compile_cache)
         todo, running, failed, limit = list(jobs), [], [], workers
         while todo or running:
             while todo and len(running) < limit:
