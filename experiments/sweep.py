@@ -2,7 +2,7 @@
 
     python -m experiments.sweep ladder|loo|reward --preset P [--seeds 3] [--run-dir DIR]
         [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--workers N]
-        [--set key=value ...]
+        [--stop-after SECONDS] [--set key=value ...]
     python -m experiments.sweep robust --source RUN_DIR [--variant full] [--run-dir DIR]
         [--resume]   (the source's own configuration and seeds: no --preset, --seeds, --set)
 
@@ -85,6 +85,10 @@ def parse_args(argv=None):
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--source", default=None, help="robust: the trained run directory")
     p.add_argument("--variant", default="full", help="robust: the variant of a sweep source")
+    p.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
+                   help="ladder, loo, reward: start no row (or job) after this much wall "
+                   "time; the report covers the finished rows, the exit status is 3, and "
+                   "--resume continues (for wall-time limits)")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache (a resumed sweep then skips compiles)")
     p.add_argument("--no-progress", action="store_true")
@@ -105,12 +109,15 @@ def main(argv=None) -> int:
             overrides[key.strip()] = value.strip()
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: expected at least 1")
+        if args.stop_after is not None and not args.stop_after > 0:
+            raise ValueError(f"--stop-after {args.stop_after}: expected seconds > 0")
         if args.kind == "robust":
             # The grid evaluates the source run as it was trained: its configuration and
             # seeds come from its directory, so these options would be silently ignored.
             given = [f for f, v in (("--preset", args.preset), ("--seeds", args.seeds),
                                     ("--set", args.overrides),
-                                    ("--workers", args.workers > 1)) if v]
+                                    ("--workers", args.workers > 1),
+                                    ("--stop-after", args.stop_after is not None)) if v]
             if given:
                 raise ValueError(f"robust evaluates the source run's own configuration and "
                                  f"seeds; {', '.join(given)} does not apply")
@@ -149,12 +156,17 @@ def main(argv=None) -> int:
 
             result = run_sweep(sweep, base, run_dir, seeds, args.resume, args.reuse,
                                not args.no_progress, args.chunk, meta,
-                               workers=args.workers, compile_cache=args.compile_cache)
+                               workers=args.workers, compile_cache=args.compile_cache,
+                               stop_after=args.stop_after)
     except (ValueError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"{args.kind}: {len(result['rows'])} rows x {len(result['seeds'])} seeds in "
           f"{time.time() - t0:.0f} s -> {os.path.join(run_dir, 'sweep.md')}")
+    if result.get("unfinished"):
+        print(f"{args.kind}: stopped by --stop-after with {', '.join(result['unfinished'])} "
+              "not run; --resume continues", file=sys.stderr)
+        return 3
     return 0
 
 

@@ -266,12 +266,14 @@ def test_cli_rejects_bad_input(capsys):
     assert cli.main(["robust"]) == 2
     assert cli.main(["ladder", "--set", "grpo.group_size=0", "--preset", "smoke"]) == 2
     assert cli.main(["ladder", "--workers", "0", "--preset", "smoke"]) == 2
+    assert cli.main(["ladder", "--stop-after", "0", "--preset", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "--seeds" in err and "nosuch" in err and "--source" in err and "group_size" in err
+    assert "--stop-after 0.0: expected seconds > 0" in err
     # robust takes the source's configuration and seeds: options that would be ignored are
     # refused by name, before any work
     for extra in (["--preset", "full"], ["--seeds", "2"], ["--set", "eval.episodes=8"],
-                  ["--workers", "2"]):
+                  ["--workers", "2"], ["--stop-after", "60"]):
         assert cli.main(["robust", "--source", "runs/nowhere"] + extra) == 2
         err = capsys.readouterr().err
         assert f"{extra[0]} does not apply" in err, err
@@ -383,6 +385,28 @@ def test_run_parallel_fails_a_job_that_runs_out_of_memory_alone(tmp_path):
         runner.run_parallel(workers=2)
     log = (tmp_path / "run" / "logs" / "baseline.log").read_text()
     assert log.count("RESOURCE_EXHAUSTED") == 2  # beside another, then alone
+
+
+def test_stop_after_starts_no_job_past_its_deadline_and_reports_the_rest(tmp_path):
+    import time
+
+    from s2d_jax.sweep import report
+
+    runner = _fake_runner(tmp_path, cap=1)
+    runner.deadline = time.perf_counter() + 0.5  # the first job (1.5 s) outlasts it
+    runner.run_parallel(workers=1)
+    assert runner.load("baseline") is not None
+    assert runner.load("semantic") is None and runner.load("dta") is None
+    # the sequential pass starts nothing past the deadline either: no training here
+    records = runner.run()
+    assert list(records) == ["baseline"] and runner.unfinished == ["semantic", "dta"]
+    res = report.sweep_record("ladder", "t", "", runner.base, [0], [], wall_s=1.0,
+                              unfinished=runner.unfinished)
+    report.write_outputs(str(tmp_path / "out"), res)  # no row: no plot, no failure
+    md = (tmp_path / "out" / "sweep.md").read_text()
+    assert "Not run yet" in md and "`semantic`, `dta`" in md
+    assert _json(str(tmp_path / "out" / "sweep.json"))["unfinished"] == ["semantic", "dta"]
+    assert not (tmp_path / "out" / "plots" / "sr_bars.png").exists()
 
 
 def test_reuse_copies_the_same_computation_and_resume_refuses_another(tmp_path):

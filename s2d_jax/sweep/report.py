@@ -64,8 +64,9 @@ def _stats(per_seed: dict, splits, metrics) -> tuple[dict, dict]:
 
 def sweep_record(kind: str, title: str, note: str, base: TrainConfig, seeds, rows: list,
                  wall_s: float, meta: dict | None = None,
-                 perception: dict | None = None) -> dict:
-    """The ``sweep.json`` object (module docstring)."""
+                 perception: dict | None = None, unfinished=()) -> dict:
+    """The ``sweep.json`` object (module docstring); ``unfinished``: the variants a
+    ``--stop-after`` left for a later ``--resume`` (no row of theirs)."""
     splits = list(base.eval.splits)
     metrics = metrics_for(base.env.protocol)
     for r in rows:
@@ -77,6 +78,7 @@ def sweep_record(kind: str, title: str, note: str, base: TrainConfig, seeds, row
             "seeds": list(seeds), "splits": splits,
             "episodes": base.eval.episodes, "metrics": list(metrics), "rows": rows,
             "paper_source": PAPER_SOURCE, "wall_s": round(wall_s, 1),
+            "unfinished": list(unfinished),
             "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
             **(meta or {})}
 
@@ -161,6 +163,9 @@ def markdown(result: dict) -> str:
              "Anderson et al.).", "", perception_line(result.get("perception", {})), "",
              f"## Ours: {head}", ""]
     lines += _table(result, head, first)
+    if result.get("unfinished"):
+        lines += ["", "Not run yet (stopped by `--stop-after`; `--resume` trains them): "
+                  + ", ".join(f"`{n}`" for n in result["unfinished"]) + "."]
     lines += _paper_table(result, first)
     if result.get("note"):
         lines += ["", result["note"]]
@@ -242,5 +247,5 @@ def write_outputs(run_dir: str, result: dict) -> None:
         f.write(markdown(result))
     if result["kind"] == "robust":
         plot_noise(result, os.path.join(run_dir, "plots", "noise.png"))
-    else:
+    elif result["rows"]:  # a run stopped before its first row has nothing to draw
         plot_sr_bars(result, os.path.join(run_dir, "plots", "sr_bars.png"))

@@ -71,8 +71,13 @@ class Runner:
     """State of one sweep run: its directory, trainers by static config, the frozen ψ."""
 
     def __init__(self, sweep: Sweep, base: TrainConfig, run_dir: str, seeds, resume: bool,
-                 reuse=(), progress: bool = True, chunk: int = 0):
+                 reuse=(), progress: bool = True, chunk: int = 0,
+                 deadline: float | None = None):
         self.sweep, self.base, self.run_dir = sweep, base, run_dir
+        # time.perf_counter() after which no unit or job starts (--stop-after): a run under
+        # a wall-time limit stops between rows, its finished rows written; --resume goes on
+        self.deadline = deadline
+        self.unfinished: list[str] = []  # variants left for a later --resume
         self.seeds, self.progress, self.chunk = [int(s) for s in seeds], progress, chunk
         self.reuse = list(reuse)
         self.fp = fingerprints(sweep, base, self.seeds)
@@ -405,8 +410,8 @@ class Runner:
         self._train_encoders_apart(
             any(self.sweep.variant(n).grpo for job in jobs for n in job), compile_cache)
         todo, running, failed, limit = list(jobs), [], [], workers
-        while todo or running:
-            while todo and len(running) < limit:
+        while (todo and not self.past_deadline()) or running:
+            while todo and len(running) < limit and not self.past_deadline():
                 job = todo.pop(0)
                 rows = ",".join(job)
                 log = os.path.join(self.run_dir, "logs", f"{rows.replace(',', '+')}.log")
@@ -458,7 +463,12 @@ class Runner:
             raise RuntimeError(f"{len(failed)} sweep job(s) failed; their finished variants "
                                "are kept (--resume continues): " + "\n".join(tails))
 
+    def past_deadline(self) -> bool:
+        return self.deadline is not None and time.perf_counter() > self.deadline
+
     def run(self) -> dict[str, dict]:
+        """Train what is not finished (unit by unit); the finished variants' records. Past
+        the deadline no unit starts: its variants go to ``self.unfinished``."""
         records = {}
         for unit in self.units():
             todo = []
@@ -470,7 +480,9 @@ class Runner:
                     records[v.name] = rec
                     if self.progress and v.name not in self._ran_in_jobs:
                         print(f"{v.name}: finished earlier, not recomputed")
-            if todo:
+            if todo and self.past_deadline():
+                self.unfinished += [v.name for v in todo]
+            elif todo:
                 self.run_unit(todo)
                 for v in todo:
                     records[v.name] = self.load(v.name)
@@ -520,23 +532,28 @@ def perception_record(cfg: TrainConfig, run_dir: str) -> dict:
 def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
               resume: bool = False, reuse=(), progress: bool = True, chunk: int = 0,
               meta: dict | None = None, workers: int = 1,
-              compile_cache: str | None = None) -> dict:
+              compile_cache: str | None = None, stop_after: float | None = None) -> dict:
     """Run ``sweep`` (module docstring) and write its report; returns the sweep record.
     ``meta`` (e.g. the preset's name and the command) is copied into ``sweep.json``.
     ``workers`` > 1 runs the sweep's jobs (:meth:`Sweep.jobs`) in that many child
     processes at a time (:meth:`Runner.run_parallel`), ``compile_cache`` their persistent
-    XLA cache; the records are the ones a sequential run writes."""
+    XLA cache; the records are the ones a sequential run writes. ``stop_after`` seconds:
+    no row or job starts after that much wall time; the report then covers the finished
+    rows and names the others (``unfinished``), which ``resume`` trains."""
     from s2d_jax.sweep import report
 
     t0 = time.perf_counter()
-    runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk)
+    runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk,
+                    None if stop_after is None else t0 + stop_after)
     if workers > 1:
         runner.run_parallel(workers, compile_cache)
     records = runner.run()
-    rows = [report.row(v.name, v.label, dict(v.paper), records[v.name]) for v in sweep.variants]
+    rows = [report.row(v.name, v.label, dict(v.paper), records[v.name])
+            for v in sweep.variants if v.name in records]
     result = report.sweep_record(sweep.kind, sweep.title, sweep.note, base, runner.seeds, rows,
                                  wall_s=time.perf_counter() - t0, meta=meta,
-                                 perception=runner.perception_record())
+                                 perception=runner.perception_record(),
+                                 unfinished=runner.unfinished)
     report.write_outputs(run_dir, result)
     return result
 
