@@ -112,6 +112,25 @@ def test_tiny_sweep_writes_every_output(tiny):
     assert "detect" in walls[0] and "detect" not in walls[1]
 
 
+def test_sweep_diff_reproduces_the_records_and_counts_the_changes(tiny, tmp_path):
+    """experiments.sweep_diff re-evaluates two finished rows with the sweep's own episodes
+    and keys: each seed's SR must be its record's, and the counts must add up."""
+    from experiments import sweep_diff
+
+    out = str(tmp_path / "diff")
+    assert sweep_diff.main([tiny, "bc", "composite", "--out", out]) == 0
+    res = _json(out + ".json")
+    for tag in ("a", "b"):
+        np.testing.assert_allclose(res["recomputed_sr"][tag], res["record_sr"][tag],
+                                   atol=0.01)
+    for p in res["per_seed"]:  # SR b - SR a = (fixed - broken) / episodes
+        assert p["sr_b"] - p["sr_a"] == pytest.approx(
+            100.0 * (p["fixed"] - p["broken"]) / res["episodes"])
+    assert res["episodes"] == EPISODES and res["seeds"] == len(SEEDS)
+    assert "## By route_m" in open(out + ".md").read()
+    assert sweep_diff.main([tiny, "bc", "nosuch"]) == 2
+
+
 def test_one_compile_per_variant(tiny):
     """BC: one trace and one XLA compile of the vmapped step for 2 seeds × 2 steps; GRPO:
     one for 2 reward variants × 2 seeds × 2 iterations; evaluation: one for both units."""
@@ -338,9 +357,9 @@ run_dir, name, fp, dev, cap = sys.argv[1:6]
 os.makedirs(dev, exist_ok=True)
 mine = os.path.join(dev, name)
 open(mine, "w").close()
-time.sleep(1.0)
+time.sleep(0.6)
 held = len(os.listdir(dev))
-time.sleep(0.5)
+time.sleep(0.3)
 os.remove(mine)
 if held > int(cap):
     print("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 17.05GiB")
@@ -393,7 +412,7 @@ def test_stop_after_starts_no_job_past_its_deadline_and_reports_the_rest(tmp_pat
     from s2d_jax.sweep import report
 
     runner = _fake_runner(tmp_path, cap=1)
-    runner.deadline = time.perf_counter() + 0.5  # the first job (1.5 s) outlasts it
+    runner.deadline = time.perf_counter() + 0.4  # the first job (0.9 s) outlasts it
     runner.run_parallel(workers=1)
     assert runner.load("baseline") is not None
     assert runner.load("semantic") is None and runner.load("dta") is None

@@ -1,0 +1,72 @@
+"""s2d_jax.sweep.episode_diff: the episodes one sweep row changes against another
+(hand-computed cases; the command end to end is in tests/test_sweep.py)."""
+
+import numpy as np
+import pytest
+
+from s2d_jax.sweep import episode_diff as D
+
+
+def _rows():
+    # 2 seeds x 4 episodes, max_steps 10
+    a = {"success": np.array([[1, 0, 0, 1], [0, 0, 1, 1]], float),
+         "oracle_success": np.array([[1, 0, 1, 1], [0, 0, 1, 1]], float),
+         "steps": np.array([[5, 10, 4, 6], [10, 3, 5, 5]], float),
+         "ne": np.zeros((2, 4))}
+    b = {"success": np.array([[1, 1, 0, 0], [1, 0, 1, 1]], float),
+         "oracle_success": np.array([[1, 1, 0, 0], [1, 0, 1, 1]], float),
+         "steps": np.full((2, 4), 5.0), "ne": np.zeros((2, 4))}
+    return a, b
+
+
+def test_compare_counts_fixed_and_broken_episodes_by_hand():
+    a, b = _rows()
+    res = D.compare(a, b, {"route_m": np.array([10.0, 20.0, 30.0, 40.0])}, max_steps=10,
+                    bins=2)
+    # fixed (a fails, b succeeds): seed 0 episode 1, seed 1 episode 0; broken: seed 0 ep 3
+    assert (res["fixed"], res["broken"]) == (2, 1)
+    assert (res["sr_a"], res["sr_b"]) == (50.0, 62.5)  # 4 / 8 and 5 / 8
+    assert res["per_seed"] == [{"sr_a": 50.0, "sr_b": 50.0, "fixed": 1, "broken": 1},
+                               {"sr_a": 50.0, "sr_b": 75.0, "fixed": 1, "broken": 0}]
+    # route quantiles [10, 25, 40]: episodes 0, 1 below 25 m, episodes 2, 3 above
+    assert res["by_feature"]["route_m"] == [
+        {"lo": 10.0, "hi": 25.0, "episodes": 2, "sr_a": 25.0, "sr_b": 75.0, "fixed": 2,
+         "broken": 0},
+        {"lo": 25.0, "hi": 40.0, "episodes": 2, "sr_a": 75.0, "sr_b": 50.0, "fixed": 0,
+         "broken": 1}]
+    # net change per episode over seeds: +1, +1, 0, -1 (episode 2 unchanged: not listed)
+    assert res["changed"] == [{"episode": 0, "fixed": 1, "broken": 0},
+                              {"episode": 1, "fixed": 1, "broken": 0},
+                              {"episode": 3, "fixed": 0, "broken": 1}]
+    # a's failures: s0e1 used all 10 steps; s0e2 passed the goal; s1e0 10 steps; s1e1
+    # stopped after 3 steps without passing it. b's three failures all stopped away.
+    assert res["failures"]["a"] == {"passed goal, stopped elsewhere": 1, "never stopped": 2,
+                                    "stopped away": 1}
+    assert res["failures"]["b"] == {"passed goal, stopped elsewhere": 0, "never stopped": 0,
+                                    "stopped away": 3}
+    md = D.markdown(res, "a", "b", "val_unseen")
+    assert "SR 50.0 → 62.5 %: 2 seed-episodes fixed, 1 broken" in md
+    assert "| 10 – 25 | 2 | 25.0 | 75.0 | 2 | 0 |" in md
+
+
+def test_compare_refuses_rows_of_different_shapes():
+    a, b = _rows()
+    b = {k: v[:1] for k, v in b.items()}
+    with pytest.raises(ValueError, match=r"\[S, B\] outcomes"):
+        D.compare(a, b, {}, max_steps=10)
+
+
+def test_episode_features_of_a_built_route():
+    from types import SimpleNamespace
+
+    # one route 0 -> (3, 4, 0) -> (3, 4, 12): 5 m then 12 m; a padded row after it
+    ep = SimpleNamespace(
+        reference=np.array([[[0, 0, 0], [3, 4, 0], [3, 4, 12], [9, 9, 9]]], float),
+        reference_len=np.array([3]), subgoal_valid=np.array([[True, True, False]]),
+        mention_mask=np.array([[0, 1, 1, 1, 0]], bool),
+        goal=np.array([[3.0, 4.0, 12.0]]), start_pose=np.array([[0.0, 0.0, 2.0, 0.0]]),
+        token_mask=np.array([[1, 1, 1, 1, 1, 1, 0, 0]], bool))
+    f = D.episode_features(ep)
+    assert f["route_m"].tolist() == [17.0] and f["corners"].tolist() == [2.0]
+    assert f["mentions"].tolist() == [3.0] and f["climb_m"].tolist() == [10.0]
+    assert f["words"].tolist() == [6.0]
