@@ -112,13 +112,13 @@ def test_tiny_sweep_writes_every_output(tiny):
     assert "detect" in walls[0] and "detect" not in walls[1]
 
 
-def test_sweep_diff_reproduces_the_records_and_counts_the_changes(tiny, tmp_path):
-    """experiments.sweep_diff re-evaluates two finished rows with the sweep's own episodes
-    and keys: each seed's SR must be its record's, and the counts must add up."""
+def test_sweep_diff_reproduces_the_records_and_counts_the_changes(runs, tiny):
+    """experiments.sweep_diff (run by tests/scripts/sweep_runs.py) re-evaluates two finished
+    rows with the sweep's own episodes and keys: each seed's SR must be its record's, and
+    the counts must add up."""
     from experiments import sweep_diff
 
-    out = str(tmp_path / "diff")
-    assert sweep_diff.main([tiny, "bc", "composite", "--out", out]) == 0
+    out = os.path.join(runs, "diff")
     res = _json(out + ".json")
     for tag in ("a", "b"):
         np.testing.assert_allclose(res["recomputed_sr"][tag], res["record_sr"][tag],

@@ -426,7 +426,7 @@ class Runner:
                                 "t0": time.perf_counter(), "beside": bool(running)})
                 if self.progress:
                     print(f"job {rows}: started (log {log})", flush=True)
-            time.sleep(1.0)
+            time.sleep(0.2)  # a poll: cheap, and a finished job frees its slot at once
             ended = [item for item in running if item["proc"].poll() is not None]
             oom = []
             for item in ended:

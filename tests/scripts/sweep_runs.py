@@ -12,7 +12,9 @@ persistent compilation cache:
    (2 variants × 2 seeds in one vmapped GRPO program), learned perception through the
    sweep's own detector; with ``--workers 2``, so that the job runs in a child process;
 2. ``robust/``: the robustness grid on its "composite" variant (one vmapped evaluation);
-3. ``reference.npz``: tests/scripts/sweep_reference.py, the seeds one by one.
+3. ``reference.npz``: tests/scripts/sweep_reference.py, the seeds one by one;
+4. ``diff.json`` / ``diff.md``: ``experiments.sweep_diff`` of "composite" against "bc" (its
+   evaluation program is the sweep's, so it loads from the persistent cache).
 
 The smoke preset, cut to what the tests read: 2 BC steps and 2 GRPO iterations (a step's
 second call reuses the first's program), 4 evaluation episodes of one split, and 2-step
@@ -65,6 +67,12 @@ def main(out: str, cache: str) -> None:
     t0 = time.perf_counter()
     sweep_reference.main(reward, os.path.join(out, "reference.npz"), cache)
     wall["reference"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    from experiments import sweep_diff
+
+    assert sweep_diff.main([reward, "bc", "composite", "--out",
+                            os.path.join(out, "diff")]) == 0, "sweep_diff failed"
+    wall["diff"] = time.perf_counter() - t0
     with open(os.path.join(out, "timings.json"), "w") as f:
         json.dump({k: round(v, 1) for k, v in wall.items()}, f)
 
