@@ -92,13 +92,13 @@ def main(argv=None) -> int:
     seeds = found[0][2]["seeds"]
     episodes = splits.make_split(args.split, n, base.env)
     keys = P.fold(P.seed_keys(seeds, "eval"), splits.SPLITS.index(args.split))
-    per, record_sr = [], []
+    per, record_sr, det = [], [], None
     for sweep, v, rec in found:
         runner = Runner(sweep, base, args.run_dir, seeds, resume=True, progress=False)
-        cfg = variant_config(base, v)
-        progs = runner.programs(cfg)
+        progs = runner.programs(variant_config(base, v))
         params = runner.load_params(v.name, progs)
-        out = jax.device_get(progs.evaluate(params, episodes, keys, runner.detector()))
+        det = runner.detector() if det is None else det  # restored once for both rows
+        out = jax.device_get(progs.evaluate(params, episodes, keys, det))
         per.append({k: np.asarray(out[k]) for k in ("success", "oracle_success", "steps",
                                                    "ne")})
         record_sr.append([rec["eval"][str(s)].get(args.split, {}).get("sr") for s in seeds])

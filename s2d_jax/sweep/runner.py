@@ -90,12 +90,6 @@ class Runner:
             raise ValueError(f"run directory {run_dir} already holds finished variants; pass "
                              "--resume to continue it or choose another --run-dir")
         os.makedirs(vdir, exist_ok=True)
-        # Atomic, under a name of this process's own: the jobs of a parallel sweep
-        # (workers > 1) write the same file while the others may be reading it.
-        path = os.path.join(run_dir, "config.json")
-        with open(f"{path}.{os.getpid()}.tmp", "w") as f:
-            json.dump(to_dict(base), f, indent=2, default=float)
-        os.replace(f"{path}.{os.getpid()}.tmp", path)
 
     # ------------------------------------------------------------------ storage
     def _json_path(self, name: str, root: str | None = None) -> str:
@@ -364,9 +358,9 @@ class Runner:
         """Train the missing frozen encoders in child processes, the two side by side: a
         device's memory, once taken, stays with the process that took it (XLA's
         allocator), so this process never touches the device and the jobs get it all."""
-        todo = [w for w, need, name in (("detect", self.base.perception == "learned",
-                                         "detect"), ("clip", need_clip, "clip"))
-                if need and not os.path.isdir(os.path.join(self.run_dir, name))]
+        todo = [what for what, need in (("detect", self.base.perception == "learned"),
+                                        ("clip", need_clip))
+                if need and not os.path.isdir(os.path.join(self.run_dir, what))]
         procs = []
         for what in todo:
             log = os.path.join(self.run_dir, "logs", f"encoder_{what}.log")
@@ -402,9 +396,8 @@ class Runner:
         jobs = self.pending_jobs()
         if not jobs:
             return
-        # This process and its children share the device: none may take XLA's default 75 %
-        # of its memory. Set before this process's backend starts (the encoders below) and
-        # inherited by the children; a value the caller chose stays.
+        # The children share the device: none may take XLA's default 75 % of its memory.
+        # Inherited by every child (encoders and jobs); a value the caller chose stays.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         os.makedirs(os.path.join(self.run_dir, "logs"), exist_ok=True)
         self._train_encoders_apart(
@@ -545,6 +538,12 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
     t0 = time.perf_counter()
     runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk,
                     None if stop_after is None else t0 + stop_after)
+    # Written once, here, before any child starts: the workers, the encoders' children
+    # and the readers of a finished run (experiments.sweep_diff) only read it.
+    path = os.path.join(run_dir, "config.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(to_dict(base), f, indent=2, default=float)
+    os.replace(path + ".tmp", path)
     if workers > 1:
         runner.run_parallel(workers, compile_cache)
     records = runner.run()

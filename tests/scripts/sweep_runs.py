@@ -13,8 +13,8 @@ persistent compilation cache:
    sweep's own detector; with ``--workers 2``, so that the job runs in a child process;
 2. ``robust/``: the robustness grid on its "composite" variant (one vmapped evaluation);
 3. ``reference.npz``: tests/scripts/sweep_reference.py, the seeds one by one;
-4. ``diff.json`` / ``diff.md``: ``experiments.sweep_diff`` of "composite" against "bc" (its
-   evaluation program is the sweep's, so it loads from the persistent cache).
+4. ``diff.json`` / ``diff.md``: ``experiments.sweep_diff`` of "composite" against "bc"
+   (here, so that its compilation overlaps the rest of the suite).
 
 The smoke preset, cut to what the tests read: 2 BC steps and 2 GRPO iterations (a step's
 second call reuses the first's program), 4 evaluation episodes of one split, and 2-step
@@ -41,7 +41,7 @@ ARGS = ["--preset", "smoke", "--seeds", str(SEEDS), "--no-progress"] + [
                  "grpo.iterations=2", "clip.steps=2", "detect.steps=2", "detect.batch=4",
                  "detect.episodes=4") for a in ("--set", kv)]
 # --workers 2: the sweep's one job (BC "bc", then the GRPO rows that start from it) runs in
-# a child process (s2d_jax.sweep.worker) after this one trains the frozen encoders, so the
+# a child process (s2d_jax.sweep.worker) after two others train the frozen encoders, so the
 # tests that compare its records with the seeds run one by one check that path too.
 REWARD = ["reward", "--rows", "basic,composite", "--workers", "2"]
 
