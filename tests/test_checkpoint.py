@@ -36,3 +36,35 @@ def test_a_field_added_since_the_save_reads_as_its_default(tmp_path):
     with pytest.raises(ValueError, match=r"key 'bc.steps': saved 700, current 800"):
         Checkpointer(str(tmp_path / "bc"), {"seed": 0, "bc": {"steps": 800, "image_sigma": 0.0},
                                             "env": env}, defaults=DEFAULTS).restore(state)
+
+
+def test_frozen_parameters_saved_on_another_device_load_here(tmp_path):
+    """Parameters written where they lived on a device this process lacks (a GPU run read
+    on a laptop; here the fourth of four host devices, in a subprocess) load onto this
+    process's device; a checkpoint of other sizes still gets the clear message."""
+    import os
+    import subprocess
+    import sys
+
+    import jax
+
+    from s2d_jax.rl.checkpoint import load_params
+
+    path = str(tmp_path / "params")
+    code = ("import jax, jax.numpy as jnp\n"
+            "from s2d_jax.rl.checkpoint import save_params\n"
+            "d = jax.devices()[3]\n"
+            "save_params(%r, {'w': jax.device_put(jnp.arange(6.0).reshape(2, 3), d),\n"
+            "                 'meta': {'n': jax.device_put(jnp.int32(3), d)}})\n" % path)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=root,
+               XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=root)
+    got = load_params(path, {"w": np.zeros((2, 3), np.float32), "meta": {"n": np.int32(3)}},
+                      "test")
+    np.testing.assert_array_equal(np.asarray(got["w"]), [[0, 1, 2], [3, 4, 5]])
+    assert got["w"].devices() == {jax.devices()[0]} and len(jax.devices()) == 1
+    with pytest.raises(ValueError, match=r"written for another configuration: n is 3, "
+                                         r"expected 4"):
+        load_params(path, {"w": np.zeros((2, 3), np.float32), "meta": {"n": np.int32(4)}},
+                    "test")

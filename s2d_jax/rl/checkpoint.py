@@ -142,6 +142,17 @@ def save_params(path: str, tree: dict) -> str:
     return path
 
 
+def _on_this_device(saved) -> Any:
+    """The saved tree's shapes and dtypes as restore targets on this process's first device.
+
+    Restored without a target, orbax places each array where it was saved and refuses a
+    checkpoint written on another machine ("Topology mismatch": parameters trained on a
+    GPU, read on a laptop's CPU). The saved shapes are kept, so a checkpoint of another
+    configuration still gets :func:`load_params`'s own message."""
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), saved)
+
+
 def load_params(path: str, want: dict, what: str) -> dict:
     """Restore a :func:`save_params` checkpoint into the structure and dtypes of ``want``.
 
@@ -154,7 +165,7 @@ def load_params(path: str, want: dict, what: str) -> dict:
         raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
     with ocp.StandardCheckpointer() as ckptr:
         try:
-            restored = ckptr.restore(path)
+            restored = ckptr.restore(path, _on_this_device(ckptr.metadata(path).item_metadata))
         except Exception as err:  # noqa: BLE001 - re-raised with the path named
             raise ValueError(f"{what} checkpoint {path!r} could not be read: {err}") from None
     flat_want = dict(jax.tree_util.tree_flatten_with_path(want)[0])
