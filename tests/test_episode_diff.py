@@ -70,3 +70,27 @@ def test_episode_features_of_a_built_route():
     assert f["route_m"].tolist() == [17.0] and f["corners"].tolist() == [2.0]
     assert f["mentions"].tolist() == [3.0] and f["climb_m"].tolist() == [10.0]
     assert f["words"].tolist() == [6.0]
+
+
+def test_loc_activity_by_hand():
+    # 2 seeds x 2 episodes. Stagnant steps 0, 3 / 0, 1 -> 2 of 4 episodes stagnate, 1.0 a
+    # step on average; LOC acted 2 steps in s0e1 only -> 1 of 4 episodes, 0.5 steps. The
+    # one episode where it acted failed (SR 0); the other three (s0e0, s1e0, s1e1) all
+    # succeeded (SR 100).
+    m = {"stagnant_steps": np.array([[0, 3], [0, 1]], float),
+         "loc_steps": np.array([[0, 2], [0, 0]], float),
+         "success": np.array([[1, 0], [1, 1]], float)}
+    assert D.loc_activity(m) == {"stagnant_episodes": 50.0, "loc_episodes": 25.0,
+                                 "stagnant_steps": 1.0, "loc_steps": 0.5, "sr_loc": 0.0,
+                                 "sr_no_loc": 100.0}
+    # rows with the counts get a LOC section; rows without (scripted agents) get none
+    a, b = _rows()
+    z = np.zeros((2, 4))
+    res = D.compare(dict(a, stagnant_steps=z, loc_steps=z), dict(b, stagnant_steps=z + 1,
+                                                                 loc_steps=z), {}, 10)
+    assert res["loc"]["a"]["loc_episodes"] == 0.0 and res["loc"]["a"]["sr_loc"] is None
+    assert res["loc"]["b"]["stagnant_episodes"] == 100.0 and res["loc"]["b"]["sr_no_loc"] == 62.5
+    md = D.markdown(res, "a", "b", "val_unseen")
+    assert "## LOC activity" in md and "| b | 100 | 0 | 1 | 0 | – | 62.5 |" in md
+    assert D.compare(a, b, {}, 10)["loc"] == {}
+    assert "LOC activity" not in D.markdown(D.compare(a, b, {}, 10), "a", "b", "val_unseen")

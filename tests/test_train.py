@@ -82,6 +82,32 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     assert trainer.traces["evaluate_rollout"] == 1
 
 
+def test_evaluation_counts_the_steps_loc_acted(trainer, bc_run, val_unseen):
+    """The per-episode LOC counts of the evaluation (rl/evaluation.py, loc_activity) are the
+    live steps of its own rollout whose policy internals say I_loc fired / LOC acted,
+    counted here in numpy, step by step; the scripted baselines carry none."""
+    _, state, _ = bc_run
+    n = CFG.eval.episodes
+    eps = jax.tree.map(lambda x: x[:n], val_unseen)
+    per, roll = jax.device_get(trainer.evaluate_rollout(state.params, eps,
+                                                        jax.random.PRNGKey(3), state.perception))
+    tr = roll.transitions
+    t_max, b = np.asarray(tr.mask).shape
+    for i in range(b):
+        stag = act = 0
+        for t in range(t_max):
+            if tr.mask[t, i]:  # the env was live: an action the episode took
+                stag += bool(tr.aux["loc_stagnant"][t, i])
+                act += bool(tr.aux["loc_active"][t, i])
+        assert (per["stagnant_steps"][i], per["loc_steps"][i]) == (stag, act), i
+        # LOC acts only when stagnant; stagnation needs Δ steps of the episode first
+        assert act <= stag <= max(0, per["steps"][i] - CFG.model.stagnation_window), i
+    assert trainer.traces["evaluate_rollout"] == 1
+    base = jax.device_get(trainer.evaluate_baselines(eps, jax.random.PRNGKey(3)))
+    assert "loc_steps" not in base["random"]
+    print("stagnant steps per episode:", per["stagnant_steps"], "LOC:", per["loc_steps"])
+
+
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
     _, bc_state, _ = bc_run
     state = trainer.grpo_init(bc_state.params, clip_params, jax.random.PRNGKey(4),
@@ -511,17 +537,18 @@ def _update_norms(new_a, new_b, old):
     return norm([a - b for a, b in zip(da, db)]), norm(db)
 
 
-def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, bc_run, grpo_batch):
+def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, grpo_batch):
     """A sweep over seeds is a ``jax.vmap`` of the step over its key: two keys at once give
-    what the two keys give one by one (BC and GRPO): the same metrics and the same update.
-    The update is compared by its norm, as tests/test_sharding.py does: some leaves (the
-    attention key biases: softmax ignores a shift shared by every key) get gradients of
-    pure rounding, which Adam scales to a step of about the learning rate, so their
-    entries follow the float order of the batched matmuls rather than the data."""
+    what the two keys give one by one: the same metrics and the same update (the GRPO step
+    here; BC's, through the sweep's own vmapped program, in tests/test_sweep.py,
+    test_vmapped_seeds_equal_seeds_one_by_one). The update is compared by its norm, as
+    tests/test_sharding.py does: some leaves (the attention key biases: softmax ignores a
+    shift shared by every key) get gradients of pure rounding, which Adam scales to a step
+    of about the learning rate, so their entries follow the float order of the batched
+    matmuls rather than the data."""
     keys = jnp.stack([jax.random.PRNGKey(50), jax.random.PRNGKey(51)])
     copy = lambda t: jax.tree.map(jnp.copy, t)
-    cases = (("bc", trainer.bc_step, bc_run[1]),
-             ("grpo", lambda s, k: trainer.grpo_step(s, k, KNOBS), grpo_batch[0]))
+    cases = (("grpo", lambda s, k: trainer.grpo_step(s, k, KNOBS), grpo_batch[0]),)
     for name, step, state in cases:
         both = jax.device_get(jax.jit(jax.vmap(step, in_axes=(None, 0)))(copy(state), keys))
         old = jax.device_get(state.params)

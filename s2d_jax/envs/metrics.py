@@ -146,7 +146,10 @@ _REPORT = {"ne": ("ne", 1.0), "sr": ("success", 100.0), "osr": ("oracle_success"
            "spl": ("spl", 100.0), "spl_clipped": ("spl_clipped", 100.0),
            "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0),
            # Episode statistics the evaluation adds beside the benchmark metrics.
-           "steps": ("steps", 1.0), "collisions": ("collisions", 1.0)}
+           "steps": ("steps", 1.0), "collisions": ("collisions", 1.0),
+           # An S2D policy's steps with LOC acting / its stagnation test firing, per episode
+           # (rl/evaluation.py, loc_activity).
+           "loc_steps": ("loc_steps", 1.0), "stagnant_steps": ("stagnant_steps", 1.0)}
 
 
 def aggregate(metrics_batch: dict, mask: jnp.ndarray | None = None) -> dict:

@@ -46,6 +46,21 @@ class Evaluation(NamedTuple):
     evaluate_oracle: Callable
 
 
+def loc_activity(tr: rollout.Transition) -> dict:
+    """Per episode [B], for an S2D policy's rollout (scripted agents: ``{}``): the live steps
+    at which LOC's stagnation test I_loc fired ("stagnant_steps": no node explored in the
+    last Δ steps, Eq. loc_score) and those at which LOC acted ("loc_steps": stagnant with a
+    reachable frontier, e_loc ≠ 0; always 0 with ``model.loc`` off, where I_loc still says
+    how often it would have fired). Whether LOC can matter on a benchmark is whether its
+    agents stagnate (docs/RESULTS.md, "The cumulative ladder on one H100")."""
+    if "loc_active" not in tr.aux:
+        return {}
+    live = tr.mask                                                       # [T, B]
+    count = lambda x: jnp.sum(live & x.astype(bool), axis=0).astype(jnp.float32)
+    return {"loc_steps": count(tr.aux["loc_active"]),
+            "stagnant_steps": count(tr.aux["loc_stagnant"])}
+
+
 def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation:
     """Greedy S2D policy and scripted baselines over ``env_cfg.max_steps`` steps.
 
@@ -66,6 +81,7 @@ def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation
         end = batch_env.outcome(roll.final_state)
         per = dict(score(roll, episodes), steps=roll.num_steps.astype(jnp.float32),
                    collisions=end.collisions.astype(jnp.float32))
+        per.update(loc_activity(roll.transitions))
         return per, roll
 
     def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None,

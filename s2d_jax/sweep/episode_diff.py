@@ -4,9 +4,10 @@
 Two rows of a sweep (say the ladder's ``semantic`` and ``dta``) evaluated on the same split
 episodes with the same keys give, per seed and episode, two outcomes. :func:`compare`
 counts the episodes a row *fixes* (failed before, succeeds now) and *breaks*, per seed and
-by episode features (route length, corners, mentioned landmarks, climb, words), and sorts
-each row's failures into kinds. Pure numpy over host arrays; the evaluation that feeds it
-is ``experiments/sweep_diff.py``.
+by episode features (route length, corners, mentioned landmarks, climb, words), sorts
+each row's failures into kinds and, for S2D policies, says how often each row's agent
+stagnated and LOC acted (:func:`loc_activity`). Pure numpy over host arrays; the
+evaluation that feeds it is ``experiments/sweep_diff.py``.
 
 Shapes: S seeds, B episodes.
 """
@@ -48,6 +49,24 @@ def failure_kinds(success, oracle_success, steps, max_steps: int) -> np.ndarray:
     out[oracle] = FAILURES[0]  # passing the goal says more than running out of steps
     out[success] = "success"
     return out
+
+
+def loc_activity(m: dict) -> dict:
+    """How often a row's agent stagnated and LOC acted, from per-episode step counts
+    ``m["stagnant_steps"]``, ``m["loc_steps"]`` and ``m["success"]`` (arrays of one shape;
+    rl/evaluation.py, ``loc_activity``): the percent of episodes with at least one
+    stagnant step and with at least one LOC step, the mean of each count per episode, and
+    the SR of the episodes where LOC acted and of the others (None where there are none)."""
+    stag = np.asarray(m["stagnant_steps"], np.float64)
+    act = np.asarray(m["loc_steps"], np.float64)
+    ok = np.asarray(m["success"]) > 0.5
+    fired = act > 0
+    sr = lambda sel: round(100.0 * float(ok[sel].mean()), 2) if sel.any() else None
+    return {"stagnant_episodes": round(100.0 * float((stag > 0).mean()), 2),
+            "loc_episodes": round(100.0 * float(fired.mean()), 2),
+            "stagnant_steps": round(float(stag.mean()), 3),
+            "loc_steps": round(float(act.mean()), 3),
+            "sr_loc": sr(fired), "sr_no_loc": sr(~fired)}
 
 
 def _bins(x: np.ndarray, bins: int) -> list[tuple[float, float, np.ndarray]]:
@@ -92,6 +111,8 @@ def compare(a: dict, b: dict, features: dict, max_steps: int, bins: int = 3,
     for tag, m in (("a", a), ("b", b)):
         k = failure_kinds(m["success"], m["oracle_success"], m["steps"], max_steps)
         kinds[tag] = {f: int((k == f).sum()) for f in FAILURES}
+    loc = {tag: loc_activity(m) for tag, m in (("a", a), ("b", b))
+           if "loc_steps" in m and "stagnant_steps" in m}
     net = fixed.sum(0) - broken.sum(0)                                 # [B]
     order = np.argsort(-np.abs(net), kind="stable")[:top]
     return {
@@ -100,7 +121,7 @@ def compare(a: dict, b: dict, features: dict, max_steps: int, bins: int = 3,
         "fixed": int(fixed.sum()), "broken": int(broken.sum()),
         "per_seed": [{"sr_a": pct(sa[s]), "sr_b": pct(sb[s]), "fixed": int(fixed[s].sum()),
                       "broken": int(broken[s].sum())} for s in range(sa.shape[0])],
-        "by_feature": by_feature, "failures": kinds,
+        "by_feature": by_feature, "failures": kinds, "loc": loc,
         "changed": [{"episode": int(i), "fixed": int(fixed[:, i].sum()),
                      "broken": int(broken[:, i].sum())} for i in order if net[i] != 0],
     }
@@ -124,6 +145,16 @@ def markdown(res: dict, name_a: str, name_b: str, split: str) -> str:
               "|---|---|---|"]
     lines += [f"| {f} | {res['failures']['a'][f]} | {res['failures']['b'][f]} |"
               for f in FAILURES]
+    if res.get("loc"):
+        rows = [(t, n) for t, n in (("a", name_a), ("b", name_b)) if t in res["loc"]]
+        fmt = lambda v: "–" if v is None else f"{v:g}"
+        lines += ["", "## LOC activity (seed-episodes)", "",
+                  "| row | stagnant episodes % | LOC episodes % | stagnant steps / ep. | "
+                  "LOC steps / ep. | SR where LOC acted | SR elsewhere |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {n} | " + " | ".join(fmt(res["loc"][t][k]) for k in (
+            "stagnant_episodes", "loc_episodes", "stagnant_steps", "loc_steps", "sr_loc",
+            "sr_no_loc")) + " |" for t, n in rows]
     if res["changed"]:
         lines += ["", "## Episodes changed most", "", "| episode | fixed | broken | instruction |",
                   "|---|---|---|---|"]
@@ -132,4 +163,5 @@ def markdown(res: dict, name_a: str, name_b: str, split: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["FEATURES", "FAILURES", "episode_features", "failure_kinds", "compare", "markdown"]
+__all__ = ["FEATURES", "FAILURES", "episode_features", "failure_kinds", "loc_activity",
+           "compare", "markdown"]
