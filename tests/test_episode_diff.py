@@ -72,7 +72,7 @@ def test_episode_features_of_a_built_route():
     assert f["words"].tolist() == [6.0]
 
 
-def test_loc_activity_by_hand():
+def test_loc_summary_by_hand():
     # 2 seeds x 2 episodes. Stagnant steps 0, 3 / 0, 1 -> 2 of 4 episodes stagnate, 1.0 a
     # step on average; LOC acted 2 steps in s0e1 only -> 1 of 4 episodes, 0.5 steps. The
     # one episode where it acted failed (SR 0); the other three (s0e0, s1e0, s1e1) all
@@ -80,7 +80,7 @@ def test_loc_activity_by_hand():
     m = {"stagnant_steps": np.array([[0, 3], [0, 1]], float),
          "loc_steps": np.array([[0, 2], [0, 0]], float),
          "success": np.array([[1, 0], [1, 1]], float)}
-    assert D.loc_activity(m) == {"stagnant_episodes": 50.0, "loc_episodes": 25.0,
+    assert D.loc_summary(m) == {"stagnant_episodes": 50.0, "loc_episodes": 25.0,
                                  "stagnant_steps": 1.0, "loc_steps": 0.5, "sr_loc": 0.0,
                                  "sr_no_loc": 100.0}
     # rows with the counts get a LOC section; rows without (scripted agents) get none

@@ -6,7 +6,7 @@ episodes with the same keys give, per seed and episode, two outcomes. :func:`com
 counts the episodes a row *fixes* (failed before, succeeds now) and *breaks*, per seed and
 by episode features (route length, corners, mentioned landmarks, climb, words), sorts
 each row's failures into kinds and, for S2D policies, says how often each row's agent
-stagnated and LOC acted (:func:`loc_activity`). Pure numpy over host arrays; the
+stagnated and LOC acted (:func:`loc_summary`). Pure numpy over host arrays; the
 evaluation that feeds it is ``experiments/sweep_diff.py``.
 
 Shapes: S seeds, B episodes.
@@ -51,7 +51,7 @@ def failure_kinds(success, oracle_success, steps, max_steps: int) -> np.ndarray:
     return out
 
 
-def loc_activity(m: dict) -> dict:
+def loc_summary(m: dict) -> dict:
     """How often a row's agent stagnated and LOC acted, from per-episode step counts
     ``m["stagnant_steps"]``, ``m["loc_steps"]`` and ``m["success"]`` (arrays of one shape;
     rl/evaluation.py, ``loc_activity``): the percent of episodes with at least one
@@ -111,7 +111,7 @@ def compare(a: dict, b: dict, features: dict, max_steps: int, bins: int = 3,
     for tag, m in (("a", a), ("b", b)):
         k = failure_kinds(m["success"], m["oracle_success"], m["steps"], max_steps)
         kinds[tag] = {f: int((k == f).sum()) for f in FAILURES}
-    loc = {tag: loc_activity(m) for tag, m in (("a", a), ("b", b))
+    loc = {tag: loc_summary(m) for tag, m in (("a", a), ("b", b))
            if "loc_steps" in m and "stagnant_steps" in m}
     net = fixed.sum(0) - broken.sum(0)                                 # [B]
     order = np.argsort(-np.abs(net), kind="stable")[:top]
@@ -163,5 +163,5 @@ def markdown(res: dict, name_a: str, name_b: str, split: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["FEATURES", "FAILURES", "episode_features", "failure_kinds", "loc_activity",
+__all__ = ["FEATURES", "FAILURES", "episode_features", "failure_kinds", "loc_summary",
            "compare", "markdown"]
