@@ -79,9 +79,13 @@ def test_update_graph_hand_sequence():
     g, _, f_new = _update(g, _pose(20.0), FREE)
     assert int(g.current) == 7 and int(g.count) == 8 and not f_new.any()
     assert float(g.dist[0, 7]) == pytest.approx(20.0)
-    # step 4 at (40, 0): full -> snap to the nearest node (7) instead of adding one
+    assert int(g.overflow) == 0  # node 7 was stored
+    # step 4 at (40, 0): full -> snap to the nearest node (7) instead of adding one; the
+    # place, 20 m > δ from every node, is one an unbounded graph would have explored
     g, _, _ = _update(g, _pose(40.0), FREE)
     assert int(g.current) == 7 and int(g.count) == 8
+    assert int(g.overflow) == 1 and g.spill_pos[0].tolist() == [40.0, 0.0, 0.0]
+    assert int(T.explored_count(g)) == 3 + 1  # nodes 0, 1, 7 explored + one overflow place
     # step 5 at (10.5, 0): snap to node 4; the new edge 7-4 of length 10 shortens d(7, 4)
     # from 7-1-4 = 14 + 4 = 18 to 10; d(7, 5) stays 7-1-5 = 14 + 4.3835 (7-4-1-5 = 18.38).
     g, _, _ = _update(g, _pose(10.5), FREE)
@@ -91,6 +95,26 @@ def test_update_graph_hand_sequence():
     assert float(g.dist[0, 7]) == pytest.approx(20.0)  # 0-1-7 = 20 = 0-1-4-7
     assert g.explored.tolist() == [True, True, False, False, True, False, False, True]
     assert bool(g.adj[4, 7]) and bool(g.adj[7, 4]) and not bool(g.adj[4, 5])
+    assert int(g.overflow) == 1  # node 4 lies 0.5 m away: nothing new
+
+
+def test_full_graph_counts_new_ground_once():
+    # capacity 4, ring of 2 overflow places, δ = 6. Step at the origin: node 0 (explored)
+    # and frontiers 1 (6, 0), 2, 3 fill the graph. Explored count 1.
+    g, _, _ = _update(T.init_graph(4, 2, spill=2), _pose(0.0), FREE)
+    assert int(g.count) == 4 and int(T.explored_count(g)) == 1
+    counts = []
+    # x = 30: 24 m from node 1 -> new place, count 2; x = 32: 2 m from the ring's (30, 0)
+    # -> hovering, still 2; x = 50: new, 3 (ring: 30, 50); x = 70: new, 4 (ring slot 0
+    # replaced: 70, 50); x = 30 again: 20 m from both ring places -> counted again, 5 (the
+    # documented simplification; ring slot 1: 70, 30); x = 5: 1 m from frontier node 1
+    # -> snap, node 1 explored (explored nodes 2), ring unchanged -> 6.
+    for x in (30.0, 32.0, 50.0, 70.0, 30.0, 5.0):
+        g, _, _ = _update(g, _pose(x), FREE)
+        counts.append(int(T.explored_count(g)))
+    assert counts == [2, 2, 3, 4, 5, 6]
+    assert int(g.overflow) == 4 and int(g.current) == 1
+    np.testing.assert_allclose(g.spill_pos, [[70, 0, 0], [30, 0, 0]])
 
 
 def _floyd(pos, adj, valid):

@@ -2,7 +2,9 @@
 
 * stagnation I_loc(t) = I(t ≥ Δ) · I(V_t^exp \\ V_{t−Δ}^exp = ∅), from a ring of the
   explored-node counts of the last Δ steps (the explored set only grows, so "no newly
-  explored node" is "equal counts");
+  explored node" is "equal counts"; ``topology.explored_count``: with the graph at its
+  capacity, the new places it can no longer store count as explored nodes, since the
+  paper's graph has no capacity and would have opened them);
 * over the reachable unexplored frontier F_t: score(v) = (1 + cos(e_v, ē))/2 −
   (d_G(v_t, v) − d_min)/(d_max − d_min + ε), v* = argmax;
 * e_loc = Enc_loc(v*) when stagnant and F_t ≠ ∅, else zeros.

@@ -103,7 +103,7 @@ class S2DNet(nn.Module):
                 h_t, e_bar, carry.hist, obs.pose_est, carry.t)
         with jax.named_scope("loc"):
             ring, stagnant = loc_lib.stagnation_update(carry.loc_ring, carry.t,
-                                                       jnp.sum(graph.explored).astype(jnp.int32))
+                                                       topo.explored_count(graph))
             e_loc, loc_active, loc_target = self.loc(graph, e_bar, obs.pose_est, stagnant)
         with jax.named_scope("decoder"):
             logits = self.decoder(h_tilde, h_t, m_t, e_loc, carry.instr_tok, carry.instr_mask)
@@ -138,7 +138,7 @@ def empty_carry(c: ModelConfig, obs: Observation, instr_tok, instr_emb) -> Polic
         instr_tok=instr_tok.astype(dt), instr_mask=obs.token_mask.astype(bool),
         instr_emb=instr_emb.astype(dt),
         hist=dta_lib.init_history(c.history, c.d_h, obs.grounding.category.shape[0], dt),
-        graph=topo.init_graph(c.max_nodes, c.d_h, dt),
+        graph=topo.init_graph(c.max_nodes, c.d_h, dt, spill=c.stagnation_window),
         loc_ring=loc_lib.init_ring(c.stagnation_window), t=jnp.zeros((), jnp.int32))
 
 

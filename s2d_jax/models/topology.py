@@ -10,6 +10,14 @@ Graph update (from the pose estimate only, never privileged state):
   return beyond the target's planar depth) and no node lies within δ/2 of its target;
   it is linked to the current node;
 * capacity V_max with masks: when the graph is full no node is added (the agent snaps).
+  Where the agent then stands farther than δ from every node, an unbounded graph would
+  have opened and explored a node: such places are kept in a ring of the last S
+  "overflow" places (S = LOC's window Δ), and a place farther than δ from every node and
+  every ring entry counts once (``overflow``). LOC's explored count is the explored nodes
+  plus that count (:func:`explored_count`), so a full graph does not read as stagnation
+  while the agent flies over new ground, and hovering at one unmapped place still does.
+  (Simplification: a place that left the ring counts again when revisited.) The node the
+  agent snaps to from afar becomes current but is not marked explored: it was not reached.
 
 Shortest paths d_G are exact metric path lengths (edge length = node distance), kept as
 an all-pairs matrix and updated incrementally: a new leaf n linked to a gets
@@ -39,7 +47,9 @@ NODE_GEO_DIM = 7  # rel. position in the body frame (3), explored, frontier, cur
 @struct.dataclass
 class GraphState:
     """pos [V, 3]; emb [V, d]; valid, explored [V]; adj [V, V] bool; dist [V, V] f32
-    all-pairs path lengths (inf: unreachable/invalid); count [] nodes used; current []."""
+    all-pairs path lengths (inf: unreachable/invalid); count [] nodes used; current [];
+    spill_pos [S, 3], spill_valid [S]: the last S places explored with the graph full;
+    overflow [] int32 such places counted (module docstring)."""
 
     pos: jax.Array
     emb: jax.Array
@@ -49,15 +59,27 @@ class GraphState:
     dist: jax.Array
     count: jax.Array
     current: jax.Array
+    spill_pos: jax.Array
+    spill_valid: jax.Array
+    overflow: jax.Array
 
 
-def init_graph(max_nodes: int, d: int, dtype=jnp.float32) -> GraphState:
+def init_graph(max_nodes: int, d: int, dtype=jnp.float32, spill: int = 1) -> GraphState:
+    """An empty graph of ``max_nodes`` slots with a ring of ``spill`` overflow places."""
     v = max_nodes
     return GraphState(
         pos=jnp.zeros((v, 3), jnp.float32), emb=jnp.zeros((v, d), dtype),
         valid=jnp.zeros((v,), bool), explored=jnp.zeros((v,), bool),
         adj=jnp.zeros((v, v), bool), dist=jnp.full((v, v), jnp.inf, jnp.float32),
-        count=jnp.zeros((), jnp.int32), current=jnp.zeros((), jnp.int32))
+        count=jnp.zeros((), jnp.int32), current=jnp.zeros((), jnp.int32),
+        spill_pos=jnp.zeros((spill, 3), jnp.float32), spill_valid=jnp.zeros((spill,), bool),
+        overflow=jnp.zeros((), jnp.int32))
+
+
+def explored_count(g: GraphState) -> jax.Array:
+    """|V^exp| as LOC's stagnation test reads it: explored nodes plus the places explored
+    while the graph was full (``overflow``) -> [] int32."""
+    return (jnp.sum(g.explored) + g.overflow).astype(jnp.int32)
 
 
 def frontier_bearings(bearing_deg: float) -> tuple[float, ...]:
@@ -153,12 +175,21 @@ def update_graph(g: GraphState, pose: jax.Array, depth: jax.Array, *, spacing: f
     dd = jnp.where(g.valid, jnp.linalg.norm(g.pos - p[None], axis=-1), jnp.inf)
     near = jnp.argmin(dd).astype(jnp.int32)
     had = g.count > 0
-    add = (~had | (dd[near] > spacing)) & (g.count < v)
+    away = ~had | (dd[near] > spacing)
+    add = away & (g.count < v)
+    # Full graph, new ground: remember the place unless one of the last S is within δ.
+    ds = jnp.where(g.spill_valid, jnp.linalg.norm(g.spill_pos - p[None], axis=-1), jnp.inf)
+    spill = away & ~add & (jnp.min(ds) > spacing)
+    slot_s = jnp.arange(g.spill_valid.shape[0]) == (g.overflow % g.spill_valid.shape[0])
+    g = g.replace(spill_pos=jnp.where((slot_s & spill)[:, None], p[None], g.spill_pos),
+                  spill_valid=g.spill_valid | (slot_s & spill),
+                  overflow=g.overflow + spill.astype(jnp.int32))
     prev = g.current
     g, slot, _ = _insert_leaves(g, p[None], prev, had, add[None])
     cur = jnp.where(add, slot[0], near).astype(jnp.int32)
     g = _add_edge(g, prev, cur, had & ~add)
-    g = g.replace(current=cur, explored=g.explored | (ids == cur))
+    # Snapped from afar (full graph): the agent is not at that node, so it stays unexplored.
+    g = g.replace(current=cur, explored=g.explored | ((ids == cur) & ~(away & ~add)))
     # frontier candidates: free, no node (nor an earlier candidate) within δ/2
     free = primitive_free(depth, bearings, spacing, fov_deg, pitch_deg, d_sens)
     ang = yaw + jnp.asarray(bearings, jnp.float32)
