@@ -545,7 +545,11 @@ def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, grpo_batch):
     tests/test_sharding.py does: some leaves (the attention key biases: softmax ignores a
     shift shared by every key) get gradients of pure rounding, which Adam scales to a step
     of about the learning rate, so their entries follow the float order of the batched
-    matmuls rather than the data."""
+    matmuls rather than the data. The text embeddings are such leaves too (the rows of
+    tokens whose gradient, a scatter-add, cancels to rounding): with them the batched and
+    the one-by-one updates of the second key differed by 1.2e-3 of the update's norm (CPU,
+    commit d2c03c7), most of it (9.3e-6 of 1.03e-5) in the prompt encoder's embedding
+    table. The two keys' updates differ from each other by 1.4 times the update's norm."""
     keys = jnp.stack([jax.random.PRNGKey(50), jax.random.PRNGKey(51)])
     copy = lambda t: jax.tree.map(jnp.copy, t)
     cases = (("grpo", lambda s, k: trainer.grpo_step(s, k, KNOBS), grpo_batch[0]),)
@@ -560,4 +564,4 @@ def test_vmap_over_keys_equals_the_seeds_one_by_one(trainer, grpo_batch):
                                            err_msg=f"{name} {i} {k}")
             assert int(new_v.step) == int(new.step) and int(new_v.skipped) == int(new.skipped)
             diff, size = _update_norms(new_v.params, new.params, old)
-            assert size > 0.0 and diff <= 1e-3 * size, (name, i, diff, size)
+            assert size > 0.0 and diff <= 3e-3 * size, (name, i, diff, size)
