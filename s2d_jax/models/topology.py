@@ -48,8 +48,9 @@ NODE_GEO_DIM = 7  # rel. position in the body frame (3), explored, frontier, cur
 class GraphState:
     """pos [V, 3]; emb [V, d]; valid, explored [V]; adj [V, V] bool; dist [V, V] f32
     all-pairs path lengths (inf: unreachable/invalid); count [] nodes used; current [];
-    spill_pos [S, 3], spill_valid [S]: the last S places explored with the graph full;
-    overflow [] int32 such places counted (module docstring)."""
+    spill_pos [S, 3]: the last S places explored with the graph full (a ring filled in
+    order, so slot j holds one once overflow > j); overflow [] int32 such places counted
+    (module docstring)."""
 
     pos: jax.Array
     emb: jax.Array
@@ -60,7 +61,6 @@ class GraphState:
     count: jax.Array
     current: jax.Array
     spill_pos: jax.Array
-    spill_valid: jax.Array
     overflow: jax.Array
 
 
@@ -72,8 +72,7 @@ def init_graph(max_nodes: int, d: int, dtype=jnp.float32, spill: int = 1) -> Gra
         valid=jnp.zeros((v,), bool), explored=jnp.zeros((v,), bool),
         adj=jnp.zeros((v, v), bool), dist=jnp.full((v, v), jnp.inf, jnp.float32),
         count=jnp.zeros((), jnp.int32), current=jnp.zeros((), jnp.int32),
-        spill_pos=jnp.zeros((spill, 3), jnp.float32), spill_valid=jnp.zeros((spill,), bool),
-        overflow=jnp.zeros((), jnp.int32))
+        spill_pos=jnp.zeros((spill, 3), jnp.float32), overflow=jnp.zeros((), jnp.int32))
 
 
 def explored_count(g: GraphState) -> jax.Array:
@@ -177,19 +176,20 @@ def update_graph(g: GraphState, pose: jax.Array, depth: jax.Array, *, spacing: f
     had = g.count > 0
     away = ~had | (dd[near] > spacing)
     add = away & (g.count < v)
-    # Full graph, new ground: remember the place unless one of the last S is within δ.
-    ds = jnp.where(g.spill_valid, jnp.linalg.norm(g.spill_pos - p[None], axis=-1), jnp.inf)
-    spill = away & ~add & (jnp.min(ds) > spacing)
-    slot_s = jnp.arange(g.spill_valid.shape[0]) == (g.overflow % g.spill_valid.shape[0])
-    g = g.replace(spill_pos=jnp.where((slot_s & spill)[:, None], p[None], g.spill_pos),
-                  spill_valid=g.spill_valid | (slot_s & spill),
+    stranded = away & ~add  # new ground, graph full: the agent will snap from afar
+    # Remember the place unless one of the last S is within δ.
+    ring = jnp.arange(g.spill_pos.shape[0])
+    ds = jnp.where(ring < g.overflow, jnp.linalg.norm(g.spill_pos - p[None], axis=-1), jnp.inf)
+    spill = stranded & (jnp.min(ds) > spacing)
+    slot_s = (ring == g.overflow % g.spill_pos.shape[0]) & spill
+    g = g.replace(spill_pos=jnp.where(slot_s[:, None], p[None], g.spill_pos),
                   overflow=g.overflow + spill.astype(jnp.int32))
     prev = g.current
     g, slot, _ = _insert_leaves(g, p[None], prev, had, add[None])
     cur = jnp.where(add, slot[0], near).astype(jnp.int32)
     g = _add_edge(g, prev, cur, had & ~add)
-    # Snapped from afar (full graph): the agent is not at that node, so it stays unexplored.
-    g = g.replace(current=cur, explored=g.explored | ((ids == cur) & ~(away & ~add)))
+    # Snapped from afar (stranded): the agent is not at that node, so it stays unexplored.
+    g = g.replace(current=cur, explored=g.explored | ((ids == cur) & ~stranded))
     # frontier candidates: free, no node (nor an earlier candidate) within δ/2
     free = primitive_free(depth, bearings, spacing, fov_deg, pitch_deg, d_sens)
     ang = yaw + jnp.asarray(bearings, jnp.float32)
