@@ -110,6 +110,14 @@ def test_tiny_sweep_writes_every_output(tiny):
     walls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["wall_s"]
              for n in ("bc", "basic")]
     assert "detect" in walls[0] and "detect" not in walls[1]
+    # each trained stage's first step call (compilation included) apart from the others
+    calls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["calls_s"]
+             for n in ("bc", "basic")]
+    assert set(calls[0]) == {"bc"} and set(calls[1]) == {"grpo"}
+    for c, st in ((calls[0], "bc"), (calls[1], "grpo")):
+        assert c[st]["first_s"] > 0.0 and c[st]["rest_s"] >= 0.0
+        assert c[st]["first_s"] + c[st]["rest_s"] <= walls[calls.index(c)][st] + 0.05
+    assert "first step call / the other calls" in md and "| grpo " in md.split("## Cost")[1]
 
 
 def test_sweep_diff_reproduces_the_records_and_counts_the_changes(runs, tiny):

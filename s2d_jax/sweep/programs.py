@@ -21,6 +21,7 @@ Shapes: N members, B episodes, T iterations of a stage, L noise settings.
 
 from __future__ import annotations
 
+import time
 from typing import Callable, NamedTuple, Sequence
 
 import jax
@@ -128,17 +129,30 @@ def make_programs(trainer: Trainer) -> Programs:
 
 
 def run_stage(step: Callable, state, keys, total: int, desc: str, progress: bool = True,
-              args: tuple = (), show: str | None = None):
+              args: tuple = (), show: str | None = None, clock: dict | None = None):
     """Iterations 0 .. total-1 of ``step(state, fold(keys, i), *args) -> (state, metrics)``
-    with a progress bar. Returns (state, curves {name: [N, total]} numpy)."""
+    with a progress bar. Returns (state, curves {name: [N, total]} numpy).
+
+    ``clock``, if given, accumulates ``first_s`` (the first call, waited for: tracing and
+    compilation included) and ``rest_s`` (the other ``total − 1`` calls, waited for): the
+    steady cost of a stage apart from its compilation, which the stage's wall time mixes.
+    """
     bar = tqdm(range(total), desc=desc, disable=not progress, dynamic_ncols=True, leave=True)
     every = max(1, total // 20)
     history = []
+    t0 = time.perf_counter()
     for i in bar:
         state, m = step(state, fold(keys, i), *args)
+        if i == 0 and clock is not None:
+            jax.block_until_ready(state)
+            t1 = time.perf_counter()
+            clock["first_s"] = clock.get("first_s", 0.0) + (t1 - t0)
         history.append(m)
         if show is not None and show in m and ((i + 1) % every == 0 or i + 1 == total):
             bar.set_postfix({show.split("/")[-1]: f"{float(jnp.mean(m[show])):.3g}"})
+    if clock is not None:
+        jax.block_until_ready(state)
+        clock["rest_s"] = clock.get("rest_s", 0.0) + (time.perf_counter() - t1)
     bar.close()
     curves = {k: np.stack([np.asarray(h[k]) for h in history], axis=1) for k in history[0]}
     return state, curves

@@ -43,7 +43,7 @@ def metrics_for(protocol: str) -> tuple[str, ...]:
 
 def row(name: str, label: str, paper: dict, rec: dict, **extra) -> dict:
     """A report row from a variant record (``per_seed`` from its ``eval``)."""
-    keep = ("stages", "switches", "reward", "wall_s", "traces", "compiles", "group",
+    keep = ("stages", "switches", "reward", "wall_s", "calls_s", "traces", "compiles", "group",
             "members", "reused_from", "fingerprint")
     out = {"name": name, "label": label, "paper": paper, "per_seed": rec["eval"]}
     out.update({k: rec[k] for k in keep if k in rec})
@@ -174,13 +174,16 @@ def markdown(result: dict) -> str:
             lines += ["", f"## Ours: {split}", ""] + _table(result, split, first)
     lines += ["", "## Cost", "", f"Total wall time {result['wall_s']:.0f} s on "
               f"{result['backend']} ({result['device']}).", "",
-              "| row | wall s | compiled programs (XLA compilations) |", "|---|---|---|"]
+              "| row | wall s | first step call / the other calls, s | compiled programs "
+              "(XLA compilations) |", "|---|---|---|---|"]
     for r in result["rows"]:
         w = ", ".join(f"{k} {v:.0f}" for k, v in r.get("wall_s", {}).items())
+        c = ", ".join(f"{st} {t['first_s']:.1f} / {t['rest_s']:.1f}"
+                      for st, t in r.get("calls_s", {}).items() if "rest_s" in t)
         if r.get("reused_from"):
-            w = f"copied from {r['reused_from']}"
+            w = c = f"copied from {r['reused_from']}"
         comp = _compiles(r.get("compiles", {}))
-        lines.append(f"| {r['label']} | {w} | {comp or '–'} |")
+        lines.append(f"| {r['label']} | {w} | {c or '–'} | {comp or '–'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -248,16 +248,17 @@ class Runner:
         return out
 
     # ------------------------------------------------------------------ units
-    def train_bc(self, progs: P.Programs, cfg: TrainConfig, desc: str):
+    def train_bc(self, progs: P.Programs, cfg: TrainConfig, desc: str,
+                 clock: dict | None = None):
         params0 = progs.init_params(P.seed_keys(self.seeds, "init"))
         k_bc = P.seed_keys(self.seeds, "bc")
         state0 = progs.bc_init(params0, k_bc, self.detector())
-        state, curves = P.run_stage(progs.bc_step, state0, k_bc,
-                                    cfg.bc.steps, f"{desc} bc", self.progress, show="bc/loss")
+        state, curves = P.run_stage(progs.bc_step, state0, k_bc, cfg.bc.steps,
+                                    f"{desc} bc", self.progress, show="bc/loss", clock=clock)
         return state.params, curves
 
     def train_grpo(self, progs: P.Programs, cfg: TrainConfig, bc_params, rewards, desc: str,
-                   used: dict | None = None):
+                   used: dict | None = None, clock: dict | None = None):
         """GRPO for members (reward r, seed s), r-major: [R·S] params and curves. Members
         train ``--chunk`` at a time (0: all), fewer where the device runs out of memory
         (the chunk that ran: ``used["grpo"]``)."""
@@ -271,7 +272,7 @@ class Runner:
             state = progs.grpo_init(params, clip_params, keys, det)
             state, curves = P.run_stage(progs.grpo_step, state, keys, cfg.grpo.iterations,
                                         f"{desc} grpo", self.progress, args=(kn,),
-                                        show="train/return")
+                                        show="train/return", clock=clock)
             return state.params, curves
 
         out, used["grpo"] = P.map_chunks_fitting(
@@ -285,7 +286,8 @@ class Runner:
         cfg = variant_config(self.base, v0)
         progs = self.programs(cfg)
         desc = v0.name if len(unit) == 1 else "+".join(v.name for v in unit)
-        wall, curves, chunks = {}, {}, {}
+        # calls: per stage, the first step call (compilation included) and the others
+        wall, curves, chunks, calls = {}, {}, {}, {}
         with count_compiles() as compiles:
             if self._det is None and self.base.perception == "learned":
                 t0 = time.perf_counter()
@@ -293,7 +295,8 @@ class Runner:
                 wall["detect"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             if v0.bc:
-                bc_params, curves["bc"] = self.train_bc(progs, cfg, desc)
+                calls["bc"] = {}
+                bc_params, curves["bc"] = self.train_bc(progs, cfg, desc, calls["bc"])
                 jax.block_until_ready(bc_params)
                 wall["bc"] = time.perf_counter() - t0
             else:
@@ -305,8 +308,10 @@ class Runner:
                     self.clip_params()
                     wall["clip"] = time.perf_counter() - t1
                     t1 = time.perf_counter()
+                calls["grpo"] = {}
                 params, curves["grpo"] = self.train_grpo(
-                    progs, cfg, bc_params, [dict(v.reward) for v in unit], desc, chunks)
+                    progs, cfg, bc_params, [dict(v.reward) for v in unit], desc, chunks,
+                    calls["grpo"])
                 jax.block_until_ready(params)
                 wall["grpo"] = time.perf_counter() - t1
                 reps = len(unit)
@@ -330,6 +335,8 @@ class Runner:
                                    .tolist() for k, c in cs.items()}
                               for st, cs in curves.items()},
                    "wall_s": {k: round(t, 2) for k, t in wall.items()},
+                   "calls_s": {st: {k: round(t, 2) for k, t in c.items()}
+                               for st, c in calls.items()},
                    "chunk": chunks,  # members a call that ran, per stage (memory)
                    "traces": progs.traces.as_dict(), "compiles": dict(compiles)}
             self._write(v.name, rec)
