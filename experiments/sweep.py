@@ -44,6 +44,9 @@ def parse_seeds(text: str) -> list[int]:
             seeds = list(range(int(text)))
     except ValueError:
         raise ValueError(f"--seeds {text!r}: expected a count (3) or a list (0,4,7)") from None
+    if not seeds and "," not in text:
+        raise ValueError(f"--seeds {text!r}: a count of zero seeds; for seed 0 alone give "
+                         "--seeds 1 (a count) or --seeds 0, (a list)")
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"--seeds {text!r}: need distinct non-negative seeds, at least one")
     return seeds

@@ -305,6 +305,10 @@ def test_cli_rejects_bad_input(capsys):
         err = capsys.readouterr().err
         assert f"{extra[0]} does not apply" in err, err
     assert cli.parse_seeds("3") == [0, 1, 2] and cli.parse_seeds("4,7") == [4, 7]
+    assert cli.parse_seeds("0,") == [0]
+    # "0" is a count of none: the error says how to ask for seed 0 alone
+    with pytest.raises(ValueError, match=r"--seeds 1 \(a count\) or --seeds 0, \(a list\)"):
+        cli.parse_seeds("0")
 
 
 def test_map_chunks_pads_to_one_shape():
