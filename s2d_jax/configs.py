@@ -658,11 +658,16 @@ _PRESETS: dict[str, TrainConfig] = {
     # over seeds 0-2, BC alone gained 4.5 points of three-split SR (12.5 -> 17.0 %) and
     # val_unseen SR after GRPO went from 15.1 to 22.9 % (docs/RESULTS.md, "Inflection
     # weighting"). DAgger mixing (0.3, from the start or from update 350; seed 0, weight 1)
-    # cost BC 6-8 points of val_unseen SR.
+    # cost BC 6-8 points of val_unseen SR. The detector trains 2,400 steps: on one H100
+    # (BC rows, 3 seeds, one detector a sweep) BC with the oracle's labels reached 21.9-24.7 %
+    # three-split SR against 19.1 % with the 1,200-step detector and 21.9 % with 2,400
+    # (AP@0.5 0.30 -> 0.38, grounding recall 0.35 -> 0.54); BC's own knobs (lr, inflection
+    # weight, steps, batch) moved nothing. A detector step costs about 0.05 s on a 2-core
+    # Zen (docs/RESULTS.md, "Where the quick preset's SR is lost: the grounding").
     "quick": TrainConfig(
         env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
         clip=ClipConfig(steps=150, batch=64),
-        detect=DetectConfig(steps=1200, batch=32, episodes=64),  # episodes = eval.episodes
+        detect=DetectConfig(steps=2400, batch=32, episodes=64),  # episodes = eval.episodes
         bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
