@@ -663,7 +663,10 @@ _PRESETS: dict[str, TrainConfig] = {
     # three-split SR against 19.1 % with the 1,200-step detector and 21.9 % with 2,400
     # (AP@0.5 0.30 -> 0.38, grounding recall 0.35 -> 0.54); BC's own knobs (lr, inflection
     # weight, steps, batch) moved nothing. A detector step costs about 0.05 s on a 2-core
-    # Zen (docs/RESULTS.md, "Where the quick preset's SR is lost: the grounding").
+    # Zen (docs/RESULTS.md, "Where the quick preset's SR is lost: the grounding"). GRPO at
+    # this size (16 x 4 x 4, or 4 x 16 x 4) moves the greedy policy by noise: on machine D
+    # it cost val_unseen 1.6-10.9 points against BC; the stage stays so that the pipeline
+    # a newcomer runs is the paper's.
     "quick": TrainConfig(
         env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
         clip=ClipConfig(steps=150, batch=64),
