@@ -114,9 +114,9 @@ def test_tiny_sweep_writes_every_output(tiny):
     calls = [_json(os.path.join(run_dir, "variants", f"{n}.json"))["calls_s"]
              for n in ("bc", "basic")]
     assert set(calls[0]) == {"bc"} and set(calls[1]) == {"grpo"}
-    for c, st in ((calls[0], "bc"), (calls[1], "grpo")):
+    for c, wall, st in zip(calls, walls, ("bc", "grpo")):
         assert c[st]["first_s"] > 0.0 and c[st]["rest_s"] >= 0.0
-        assert c[st]["first_s"] + c[st]["rest_s"] <= walls[calls.index(c)][st] + 0.05
+        assert c[st]["first_s"] + c[st]["rest_s"] <= wall[st] + 0.05
     assert "first step call / the other calls" in md and "| grpo " in md.split("## Cost")[1]
 
 

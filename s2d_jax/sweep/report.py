@@ -179,7 +179,7 @@ def markdown(result: dict) -> str:
     for r in result["rows"]:
         w = ", ".join(f"{k} {v:.0f}" for k, v in r.get("wall_s", {}).items())
         c = ", ".join(f"{st} {t['first_s']:.1f} / {t['rest_s']:.1f}"
-                      for st, t in r.get("calls_s", {}).items() if "rest_s" in t)
+                      for st, t in r.get("calls_s", {}).items())
         if r.get("reused_from"):
             w = c = f"copied from {r['reused_from']}"
         comp = _compiles(r.get("compiles", {}))
