@@ -386,6 +386,11 @@ class ClipConfig:
     # Convolutions of the frozen ψ_I inside the reward and the revisit test: "float32" |
     # "bfloat16" (parameters stay float32; pre-training always runs in float32).
     compute_dtype: str = "float32"
+    # "" trains ψ_I, ψ_T in the run's clip stage; otherwise the stage loads them, frozen, from
+    # pretrained perception: a name shipped in s2d_jax/assets ("quick": the quick preset's)
+    # or the path of a NAME_clip.msgpack file (rl/pretrained.py; made by
+    # experiments.pretrain_perception). steps, batch and lr then describe nothing run here.
+    pretrained: str = ""
 
     def __post_init__(self):
         _at_least(self, "steps d_embed image_width text_width min_pixels", 1)
@@ -407,6 +412,9 @@ class DetectConfig:
     score_threshold: float = 0.3  # a centre peak becomes a proposal from this heat score
     grounding_threshold: float = 0.5  # a landmark proposal is grounded from this probability
     landmarks_only: bool = True  # Proposals: landmark detections only (as the oracle's)
+    # "" trains the detector in the run's detect stage; otherwise the stage loads it, frozen,
+    # from pretrained perception (as ClipConfig.pretrained: a shipped name or a path).
+    pretrained: str = ""
 
     def __post_init__(self):
         _at_least(self, "width d_ground steps batch episodes", 1)

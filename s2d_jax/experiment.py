@@ -31,7 +31,7 @@ from s2d_jax.configs import TrainConfig, to_dict
 from s2d_jax.envs import language, splits
 from s2d_jax.envs.metrics import summarize
 from s2d_jax.models.dta import prompt_to_text
-from s2d_jax.rl import clip, detect, detect_eval, rollout
+from s2d_jax.rl import clip, detect, detect_eval, pretrained, rollout
 from s2d_jax.rl.checkpoint import restore_latest, stage_checkpointer
 from s2d_jax.rl.grpo_step import grpo_knobs
 from s2d_jax.rl.loop import cadence, train_loop
@@ -179,6 +179,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {unknown}; expected a subset of {STAGES}")
+    pretrained.check(config)  # named frozen perception: present and made for these views
     if trainer is not None and static_config(trainer.config) != static_config(config):
         raise ValueError("run: the trainer was built for another configuration (its "
                          "static_config differs)")
@@ -276,10 +277,15 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
             pre.submit("eval_oracle", trainer.evaluate_oracle, lambda: (params0, *eval_args()))
 
 
-def _train_encoder(config, key) -> tuple:
-    """The ``clip`` stage's work: ψ_I, ψ_T trained from ``key`` and their metrics, the
+def _train_encoder(config, key, like) -> tuple:
+    """The ``clip`` stage's work: ψ_I, ψ_T trained from ``key`` (or, with
+    ``clip.pretrained``, loaded into the structure of ``like``) and their metrics, the
     held-out retrieval accuracy among 16 test-split descriptions included."""
-    params, metrics = clip.train_clip(key, config.env, config.clip)
+    if config.clip.pretrained:
+        params = clip.load_clip(pretrained.model_file(config.clip.pretrained, "clip"), like)
+        metrics = {"clip/pretrained": 1.0}
+    else:
+        params, metrics = clip.train_clip(key, config.env, config.clip)
     n_ret = 16
     metrics.update({"clip/retrieval_top1_test": float(clip.retrieval_accuracy(
         params, key, config.env, n_ret, "test")), "clip/retrieval_chance": 1.0 / n_ret})
@@ -309,25 +315,29 @@ def _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre, 
                 is not None else clip_like
         params, cm = trained
         if progress:
-            print(f"clip: loss {cm['clip/loss']:.3f}, held-out retrieval top-1 "
+            how = ("pretrained (" + config.clip.pretrained + ")" if config.clip.pretrained
+                   else f"loss {cm['clip/loss']:.3f}")
+            print(f"clip: {how}, held-out retrieval top-1 "
                   f"{cm['clip/retrieval_top1_test']:.2f} (chance "
                   f"{cm['clip/retrieval_chance']:.3f})")
-        logger.log("clip", config.clip.steps, cm)
-        ckpts["clip"].save(config.clip.steps, params)
+        done = 0 if config.clip.pretrained else config.clip.steps  # steps run here
+        logger.log("clip", done, cm)
+        ckpts["clip"].save(done, params)
         return params
 
-    if train_clip and progress:
+    if train_clip and progress and not config.clip.pretrained:
         print(f"clip: training the frozen image-text encoder ({config.clip.steps} steps)")
     perceive = lambda: train_perception(config, stages, progress, logger, ckpts["detect"],
                                         det_like, k_det)
     if not (overlap and train_clip and det_like is not None):
-        clip_params = finish_clip(_train_encoder(config, k_clip) if train_clip else None)
+        clip_params = finish_clip(_train_encoder(config, k_clip, clip_like) if train_clip else None)
         lap("clip")
         det_params = perceive()
         lap("detect")
     else:
         with concurrent.futures.ThreadPoolExecutor(1) as side:
-            job = side.submit(lambda: (time.time(), _train_encoder(config, k_clip), time.time()))
+            job = side.submit(lambda: (time.time(), _train_encoder(config, k_clip, clip_like),
+                                       time.time()))
             det_params = perceive()
             lap("detect")
             t0, trained, t1 = job.result()
@@ -432,6 +442,16 @@ def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_li
     if "detect" not in stages and not any(s in stages for s in NEEDS_PERCEPTION):
         return det_like  # no stage of this call acts on perception
     d_cfg = config.detect
+    if d_cfg.pretrained:  # frozen, from a file; its held-out quality measured here as well
+        params = detect.load_detector(pretrained.model_file(d_cfg.pretrained, "detect"),
+                                      det_like)
+        dm = dict(detect_eval.assess(params, key, config.env, d_cfg, config.eval.episodes),
+                  **{"detect/pretrained": 1.0})
+        if progress:
+            print(detect_eval.summary_line(dm, f"pretrained ({d_cfg.pretrained})"))
+        logger.log("detect", 0, dm)
+        ckpt.save(0, params)
+        return params
     bar = tqdm(total=d_cfg.steps, desc="detect", disable=not progress)
 
     def show(step, m):

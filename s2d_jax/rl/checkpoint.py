@@ -130,16 +130,30 @@ def _first_difference(a, b, path: str = "") -> str:
 
 
 def save_params(path: str, tree: dict) -> str:
-    """Write a parameter tree to the orbax directory ``path`` (atomic, overwrites).
+    """Write a parameter tree to ``path`` (atomic, overwrites): an orbax directory, or one
+    msgpack file when ``path`` ends in ``.msgpack`` (:data:`PARAMS_FILE_SUFFIX`: the
+    shipped pretrained perception, ``s2d_jax/assets``, one small file a model).
 
     ``tree`` holds the parameters and, under ``"meta"``, the static sizes (int scalars)
     that :func:`load_params` checks first. Used for the frozen models (ψ_I/ψ_T, detector).
     """
     path = os.path.abspath(path)
+    if path.endswith(PARAMS_FILE_SUFFIX):
+        from flax import serialization
+
+        data = serialization.msgpack_serialize(jax.tree.map(np.asarray, jax.device_get(tree)))
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+        return path
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(path, tree, force=True)
         ckptr.wait_until_finished()
     return path
+
+
+PARAMS_FILE_SUFFIX = ".msgpack"
 
 
 def _on_this_device(saved) -> Any:
@@ -153,6 +167,19 @@ def _on_this_device(saved) -> Any:
     return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), saved)
 
 
+def _read_params_file(path: str, what: str) -> dict:
+    """The nested dict of numpy arrays in a :func:`save_params` msgpack file."""
+    from flax import serialization
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what} parameter file {path!r} does not exist")
+    try:
+        with open(path, "rb") as f:
+            return serialization.msgpack_restore(f.read())
+    except Exception as err:  # noqa: BLE001 - re-raised with the path named
+        raise ValueError(f"{what} parameter file {path!r} could not be read: {err}") from None
+
+
 def load_params(path: str, want: dict, what: str) -> dict:
     """Restore a :func:`save_params` checkpoint into the structure and dtypes of ``want``.
 
@@ -161,13 +188,18 @@ def load_params(path: str, want: dict, what: str) -> dict:
     the static sizes under ``"meta"`` first (the clearest message), then the shapes.
     """
     path = os.path.abspath(path)
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
-    with ocp.StandardCheckpointer() as ckptr:
-        try:
-            restored = ckptr.restore(path, _on_this_device(ckptr.metadata(path).item_metadata))
-        except Exception as err:  # noqa: BLE001 - re-raised with the path named
-            raise ValueError(f"{what} checkpoint {path!r} could not be read: {err}") from None
+    if path.endswith(PARAMS_FILE_SUFFIX):
+        restored = _read_params_file(path, what)
+    else:
+        if not os.path.isdir(path):
+            raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
+        with ocp.StandardCheckpointer() as ckptr:
+            try:
+                restored = ckptr.restore(path,
+                                         _on_this_device(ckptr.metadata(path).item_metadata))
+            except Exception as err:  # noqa: BLE001 - re-raised with the path named
+                raise ValueError(f"{what} checkpoint {path!r} could not be read: {err}") \
+                    from None
     flat_want = dict(jax.tree_util.tree_flatten_with_path(want)[0])
     flat_got = dict(jax.tree_util.tree_flatten_with_path(restored)[0])
     if set(flat_want) != set(flat_got):

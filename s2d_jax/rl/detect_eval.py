@@ -199,18 +199,28 @@ def train_and_assess(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, eval_epi
     ``detect/ap50``, ``ground/recall`` -> ``detect/ground_recall``). The one recipe of the
     main job's ``detect`` stage and of a sweep's shared detector."""
     params, metrics = detect.train_detector(key, env_cfg, detect_cfg, progress_cb)
-    quality = evaluate_detector(params, key, env_cfg, detect_cfg,
-                                episodes=min(REPORT_EPISODES, eval_episodes),
-                                views=REPORT_VIEWS)
-    metrics.update({k.replace("det/", "detect/").replace("ground/", "detect/ground_"): v
-                    for k, v in quality.items()})
+    metrics.update(assess(params, key, env_cfg, detect_cfg, eval_episodes))
     return params, metrics
 
 
-def summary_line(metrics: dict) -> str:
-    """One line of a :func:`train_and_assess` result for the console."""
+def assess(params, key, env_cfg: EnvConfig, detect_cfg: DetectConfig,
+           eval_episodes: int) -> dict:
+    """The held-out quality a run reports with its detector, trained or pretrained:
+    :func:`evaluate_detector` on the first min(REPORT_EPISODES, ``eval_episodes``)
+    val_unseen episodes, under the ``detect/`` names."""
+    quality = evaluate_detector(params, key, env_cfg, detect_cfg,
+                                episodes=min(REPORT_EPISODES, eval_episodes),
+                                views=REPORT_VIEWS)
+    return {k.replace("det/", "detect/").replace("ground/", "detect/ground_"): v
+            for k, v in quality.items()}
+
+
+def summary_line(metrics: dict, source: str | None = None) -> str:
+    """One line of a :func:`train_and_assess` (or, ``source`` naming it, a pretrained
+    detector's :func:`assess`) result for the console."""
     m = metrics
-    return (f"detect: loss {m['detect/loss']:.3f}; val_unseen AP@0.5 {m['detect/ap50']:.2f}, "
+    how = source or f"loss {m['detect/loss']:.3f}"
+    return (f"detect: {how}; val_unseen AP@0.5 {m['detect/ap50']:.2f}, "
             f"recall {m['detect/recall']:.2f}, precision {m['detect/precision']:.2f}, "
             f"category {m['detect/cat_acc']:.2f}, grounding recall "
             f"{m['detect/ground_recall']:.2f}")

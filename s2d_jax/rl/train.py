@@ -76,7 +76,8 @@ def static_config(config: TrainConfig) -> TrainConfig:
     the reward window and the semantic-reward form, and the frozen encoder's compute
     dtype, the perception mode and the detector's sizes and thresholds (learned perception
     runs inside the steps). Reset: the seed, the logging, evaluation and checkpoint
-    cadences, the evaluation section, the encoder's and the detector's training, and what
+    cadences, the evaluation section, the encoder's and the detector's training (or the
+    pretrained files they come from), and what
     the GRPO step takes as traced ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``,
     ``grpo.beta``). Two configs with equal static parts can share one trainer.
     """
@@ -87,7 +88,8 @@ def static_config(config: TrainConfig) -> TrainConfig:
         log_every=d.log_every, eval_every=d.eval_every, checkpoint_every=d.checkpoint_every,
         clip=ClipConfig(compute_dtype=config.clip.compute_dtype),
         detect=dataclasses.replace(config.detect, steps=d.detect.steps, batch=d.detect.batch,
-                                   lr=d.detect.lr, episodes=d.detect.episodes),
+                                   lr=d.detect.lr, episodes=d.detect.episodes,
+                                   pretrained=d.detect.pretrained),
         grpo=dataclasses.replace(config.grpo, clip_eps=g0.clip_eps, beta=g0.beta,
                                  eval_every=g0.eval_every))
 

@@ -42,7 +42,7 @@ import numpy as np
 from s2d_jax.configs import TrainConfig, apply_overrides, to_dict
 from s2d_jax.envs import splits
 from s2d_jax.envs.metrics import summarize
-from s2d_jax.rl import checkpoint, clip, detect, detect_eval
+from s2d_jax.rl import checkpoint, clip, detect, detect_eval, pretrained
 from s2d_jax.rl.tracing import count_compiles
 from s2d_jax.rl.train import make_train, static_config
 from s2d_jax.sweep import programs as P
@@ -173,6 +173,10 @@ class Runner:
             like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
             if os.path.isdir(path):
                 self._clip = P.uncommitted(clip.load_clip(path, like))
+            elif cfg.clip.pretrained:  # frozen from a file (rl/pretrained.py), kept beside
+                self._clip = clip.load_clip(pretrained.model_file(cfg.clip.pretrained, "clip"),
+                                            like)
+                clip.save_clip(path, self._clip)
             else:
                 if self.progress:
                     print(f"clip: training the frozen image-text encoder ({cfg.clip.steps} "
@@ -193,18 +197,27 @@ class Runner:
             if os.path.isdir(path):
                 self._det = P.uncommitted(detect.load_detector(path, like))
             else:
-                if self.progress:
-                    print(f"detect: training the frozen detector ({cfg.detect.steps} steps, "
-                          "shared by every row: learned perception)")
                 key = P.seed_keys(self.seeds[:1], "detect")[0]
-                params, metrics = detect_eval.train_and_assess(key, cfg.env, cfg.detect,
-                                                               cfg.eval.episodes)
+                source = cfg.detect.pretrained
+                if source:  # frozen from a file (rl/pretrained.py); measured as if trained
+                    params = detect.load_detector(pretrained.model_file(source, "detect"), like)
+                    metrics = detect_eval.assess(params, key, cfg.env, cfg.detect,
+                                                 cfg.eval.episodes)
+                    steps = None
+                else:
+                    if self.progress:
+                        print(f"detect: training the frozen detector ({cfg.detect.steps} "
+                              "steps, shared by every row: learned perception)")
+                    params, metrics = detect_eval.train_and_assess(key, cfg.env, cfg.detect,
+                                                                   cfg.eval.episodes)
+                    steps = cfg.detect.steps
                 if self.progress:
-                    print(detect_eval.summary_line(metrics))
+                    print(detect_eval.summary_line(metrics, source and f"pretrained ({source})"))
                 # The record first: detect/ (written atomically) marks a finished detector.
                 with open(os.path.join(self.run_dir, "detect.json.tmp"), "w") as f:
-                    json.dump({"seed": self.seeds[0], "steps": cfg.detect.steps,
-                               "metrics": metrics}, f, indent=1, default=float)
+                    json.dump({"seed": None if source else self.seeds[0], "steps": steps,
+                               "pretrained": source or None, "metrics": metrics}, f,
+                              indent=1, default=float)
                 os.replace(os.path.join(self.run_dir, "detect.json.tmp"),
                            os.path.join(self.run_dir, "detect.json"))
                 detect.save_detector(path, params)
@@ -519,6 +532,8 @@ def perception_record(cfg: TrainConfig, run_dir: str) -> dict:
     if cfg.perception != "learned":
         return out
     out.update(detector=os.path.join(run_dir, "detect"), trained_by="sweep")
+    if cfg.detect.pretrained:
+        out["trained_by"] = f"pretrained ({cfg.detect.pretrained})"
     path = os.path.join(run_dir, "detect.json")
     if os.path.exists(path):
         with open(path) as f:
@@ -542,6 +557,7 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
     rows and names the others (``unfinished``), which ``resume`` trains."""
     from s2d_jax.sweep import report
 
+    pretrained.check(base)  # named frozen perception: present and made for these views
     t0 = time.perf_counter()
     runner = Runner(sweep, base, run_dir, seeds, resume, reuse, progress, chunk,
                     None if stop_after is None else t0 + stop_after)
