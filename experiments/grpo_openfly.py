@@ -41,9 +41,13 @@ def preset_help(default: str = "quick") -> str:
               f"({c.bc.chunk} actions a step)")
         det = (f"detect {c.detect.steps} x {c.detect.batch} views, "
                if c.perception == "learned" else "")
+        enc = f"CLIP {c.clip.steps} x {c.clip.batch} views, "
+        if c.clip.pretrained:
+            enc = f"CLIP pretrained ({c.clip.pretrained}), "
+        if c.detect.pretrained and det:
+            det = f"detector pretrained ({c.detect.pretrained}), "
         text = (f"{'(default) ' if name == default else ''}{cam.width}x{cam.height} RGB-D, "
-                f"d_h={c.model.d_h}, H={c.model.history}; CLIP {c.clip.steps} x "
-                f"{c.clip.batch} views, {det}{bc}, GRPO "
+                f"d_h={c.model.d_h}, H={c.model.history}; {enc}{det}{bc}, GRPO "
                 f"{g.iterations} x ({g.episodes_per_iter} episodes x {g.group_size} "
                 f"trajectories); {c.eval.episodes} eval episodes a split. Sized for "
                 f"{SIZED_FOR.get(name, 'no stated machine')}.")

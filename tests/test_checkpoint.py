@@ -68,3 +68,32 @@ def test_frozen_parameters_saved_on_another_device_load_here(tmp_path):
                                          r"expected 4"):
         load_params(path, {"w": np.zeros((2, 3), np.float32), "meta": {"n": np.int32(4)}},
                     "test")
+
+
+def test_one_file_parameters_round_trip_and_name_what_differs(tmp_path):
+    """A ``.msgpack`` path (the shipped pretrained perception) holds the same tree as an
+    orbax directory does, with the same checks on load: the sizes under "meta" first,
+    then each parameter's shape, every message naming the file."""
+    from s2d_jax.rl.checkpoint import load_params, save_params
+
+    path = str(tmp_path / "enc.msgpack")
+    w = np.arange(6.0, dtype=np.float32).reshape(2, 3)
+    tree = {"layer": {"w": w, "b": np.array([0.5, -1.0], np.float32)},
+            "meta": {"n": np.int32(3)}}
+    assert save_params(path, tree) == path and not (tmp_path / "enc.msgpack.tmp").exists()
+    want = {"layer": {"w": np.zeros((2, 3), np.float32), "b": np.zeros(2, np.float32)},
+            "meta": {"n": np.int32(3)}}
+    got = load_params(path, want, "ENC")
+    np.testing.assert_array_equal(got["layer"]["w"], w)
+    np.testing.assert_array_equal(got["layer"]["b"], [0.5, -1.0])
+    with pytest.raises(ValueError, match=r"ENC checkpoint .*enc\.msgpack.*n is 3, expected 4"):
+        load_params(path, dict(want, meta={"n": np.int32(4)}), "ENC")
+    bad = dict(want, layer={"w": np.zeros((3, 2), np.float32), "b": np.zeros(2, np.float32)})
+    with pytest.raises(ValueError, match=r"\['layer'\]\['w'\] has shape \(2, 3\), expected "
+                                         r"\(3, 2\)"):
+        load_params(path, bad, "ENC")
+    with pytest.raises(FileNotFoundError, match="ENC parameter file .*missing.msgpack"):
+        load_params(str(tmp_path / "missing.msgpack"), want, "ENC")
+    (tmp_path / "junk.msgpack").write_bytes(b"\x00not msgpack")
+    with pytest.raises(ValueError, match="ENC parameter file .*junk.msgpack.*could not be"):
+        load_params(str(tmp_path / "junk.msgpack"), want, "ENC")
