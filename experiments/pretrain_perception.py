@@ -30,6 +30,18 @@ def _commit() -> str | None:
         return None
 
 
+def _host() -> dict:
+    """The host's CPU model and core count (the record's machine beside the device kind)."""
+    model = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f
+                          if line.startswith("model name")), None)
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count()}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.pretrain_perception",
                                 description=__doc__.splitlines()[0])
@@ -107,6 +119,7 @@ def main(argv=None) -> int:
                                              "experiments.pretrain_perception",
                                              *(argv if argv is not None else sys.argv[1:])],
               "commit": args.commit or _commit(), "device": jax.devices()[0].device_kind,
+              "host": _host(),
               "jax": jax.__version__, "created": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
               "preset": args.preset, "seed": config.seed,
               "trained_for": pretrained.trained_for(config),

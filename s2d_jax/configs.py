@@ -675,10 +675,17 @@ _PRESETS: dict[str, TrainConfig] = {
     # this size (16 x 4 x 4, or 4 x 16 x 4) moves the greedy policy by noise: on machine D
     # it cost val_unseen 1.6-10.9 points against BC; the stage stays so that the pipeline
     # a newcomer runs is the paper's.
+    # Perception is pretrained, as the paper's CLIP and detectors are: the clip and detect
+    # stages load s2d_jax/assets/quick_*.msgpack (quick.json says how they were made: the
+    # detector 10,000 x 64 views, CLIP 600 x 128, on the 2-core machine D) instead of
+    # spending about 7.5 of a 2-core CPU's minutes on them; the budgets below are what
+    # --set clip.pretrained= --set detect.pretrained= trains in the run (README, "What the
+    # job does"; docs/RESULTS.md, "Pretrained frozen perception").
     "quick": TrainConfig(
         env=dataclasses.replace(OPENFLY_ENV, task=OPENFLY_TASK),
-        clip=ClipConfig(steps=150, batch=64),
-        detect=DetectConfig(steps=2400, batch=32, episodes=64),  # episodes = eval.episodes
+        clip=ClipConfig(steps=150, batch=64, pretrained="quick"),
+        detect=DetectConfig(steps=2400, batch=32, episodes=64,  # episodes = eval.episodes
+                            pretrained="quick"),
         bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
