@@ -15,9 +15,9 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; seed 0 took 10 min 50 s on a "
-                       "2-core EPYC; seeds 0-2 gave val_unseen SR 18.8-29.7 %, BC alone "
-                       "18.8-21.9 %; docs/RESULTS.md)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; with its pretrained perception "
+                       "seeds 0-2 took 12 min 10 s to 13 min 01 s on a 2-core EPYC and gave "
+                       "val_unseen SR 14.1-25.0 %, BC alone 17.2-23.4 %; docs/RESULTS.md)",
              "full": "one GPU (learned perception, climb stated: 4 min 36 s to 5 min 23 s "
                      "on an H100; seeds 0-2 with BC on clean views: val_unseen SR "
                      "56.2-61.3 %; seed 2 with BC under image noise: 62.5 %; "

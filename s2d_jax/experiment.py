@@ -431,9 +431,10 @@ def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_li
     a run killed inside the stage retrains it to the same parameters on resume. Logged at
     the stage's last step: the training losses (``detect/loss`` …) and the held-out
     quality on val_unseen views (``detect/ap50``, ``detect/map50``, ``detect/recall``,
-    ``detect/precision``,
-    ``detect/cat_acc``, ``detect/col_acc``, ``detect/ground_recall``,
-    ``detect/ground_precision``).
+    ``detect/precision``, ``detect/cat_acc``, ``detect/col_acc``, ``detect/ground_recall``,
+    ``detect/ground_precision``). With ``detect.pretrained`` the stage loads the named
+    file instead (``rl/pretrained.py``) and logs, at step 0, its held-out quality and
+    ``detect/pretrained`` 1.
     """
     if det_like is None:
         return None

@@ -77,9 +77,9 @@ def static_config(config: TrainConfig) -> TrainConfig:
     dtype, the perception mode and the detector's sizes and thresholds (learned perception
     runs inside the steps). Reset: the seed, the logging, evaluation and checkpoint
     cadences, the evaluation section, the encoder's and the detector's training (or the
-    pretrained files they come from), and what
-    the GRPO step takes as traced ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``,
-    ``grpo.beta``). Two configs with equal static parts can share one trainer.
+    pretrained files they come from), and what the GRPO step takes as traced
+    ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``). Two configs
+    with equal static parts can share one trainer.
     """
     g0 = GRPOConfig()
     d = TrainConfig()
