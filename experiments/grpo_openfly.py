@@ -117,9 +117,6 @@ def main(argv=None, **parser_kwargs) -> int:
     args = parse_args(argv, **parser_kwargs)
     try:
         config = build_config(args)
-        from s2d_jax.rl import pretrained
-
-        pretrained.check(config)  # named frozen perception: present and made for these views
         stages = tuple(s for s in args.stages.split(",") if s)
         from s2d_jax.experiment import STAGES
 

@@ -282,7 +282,7 @@ def _train_encoder(config, key, like) -> tuple:
     ``clip.pretrained``, loaded into the structure of ``like``) and their metrics, the
     held-out retrieval accuracy among 16 test-split descriptions included."""
     if config.clip.pretrained:
-        params = clip.load_clip(pretrained.model_file(config.clip.pretrained, "clip"), like)
+        params = pretrained.load_clip(config.clip.pretrained, like)
         metrics = {"clip/pretrained": 1.0}
     else:
         params, metrics = clip.train_clip(key, config.env, config.clip)
@@ -444,10 +444,9 @@ def train_perception(config: TrainConfig, stages, progress, logger, ckpt, det_li
         return det_like  # no stage of this call acts on perception
     d_cfg = config.detect
     if d_cfg.pretrained:  # frozen, from a file; its held-out quality measured here as well
-        params = detect.load_detector(pretrained.model_file(d_cfg.pretrained, "detect"),
-                                      det_like)
-        dm = dict(detect_eval.assess(params, key, config.env, d_cfg, config.eval.episodes),
-                  **{"detect/pretrained": 1.0})
+        params, dm = detect_eval.load_and_assess(key, config.env, d_cfg, config.eval.episodes,
+                                                 det_like)
+        dm["detect/pretrained"] = 1.0
         if progress:
             print(detect_eval.summary_line(dm, f"pretrained ({d_cfg.pretrained})"))
         logger.log("detect", 0, dm)

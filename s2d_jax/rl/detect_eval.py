@@ -203,6 +203,17 @@ def train_and_assess(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, eval_epi
     return params, metrics
 
 
+def load_and_assess(key, env_cfg: EnvConfig, detect_cfg: DetectConfig, eval_episodes: int,
+                    like: det_lib.DetectorParams) -> tuple[det_lib.DetectorParams, dict]:
+    """:func:`train_and_assess` for a pretrained detector: the file ``detect_cfg.pretrained``
+    names (``rl/pretrained.py``), loaded into the structure of ``like``, and its held-out
+    quality (:func:`assess`). The one recipe of the main job and of a sweep."""
+    from s2d_jax.rl import pretrained
+
+    params = pretrained.load_detector(detect_cfg.pretrained, like)
+    return params, assess(params, key, env_cfg, detect_cfg, eval_episodes)
+
+
 def assess(params, key, env_cfg: EnvConfig, detect_cfg: DetectConfig,
            eval_episodes: int) -> dict:
     """The held-out quality a run reports with its detector, trained or pretrained:

@@ -30,10 +30,10 @@ import json
 import os
 
 from s2d_jax.configs import TrainConfig
+from s2d_jax.rl.checkpoint import PARAMS_FILE_SUFFIX as SUFFIX
 
 ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets")
 KINDS = ("clip", "detect")
-SUFFIX = ".msgpack"
 
 
 def model_file(spec: str, kind: str) -> str:
@@ -116,13 +116,27 @@ def check(config: TrainConfig) -> dict:
         got = record["trained_for"]
         for key, value in want.items():
             if key not in got or got[key] != value:
-                field = "clip" if kind == "clip" else "detect"
                 raise ValueError(
                     f"pretrained perception {path!r} was trained for {key}="
                     f"{got.get(key, '(absent)')!r}, this run has {value!r}; set "
-                    f"{field}.pretrained= (empty) to train it in the run instead")
+                    f"{kind}.pretrained= (empty) to train it in the run instead")
         records[kind] = record
     return records
+
+
+def load_clip(spec: str, like):
+    """ψ_I, ψ_T from the file ``spec`` names, in the structure of ``like`` (ClipParams)."""
+    from s2d_jax.rl import clip
+
+    return clip.load_clip(model_file(spec, "clip"), like)
+
+
+def load_detector(spec: str, like):
+    """The detector and grounding head from the file ``spec`` names, in the structure of
+    ``like`` (DetectorParams)."""
+    from s2d_jax.rl import detect
+
+    return detect.load_detector(model_file(spec, "detect"), like)
 
 
 def write_info(path: str, record: dict) -> str:

@@ -174,8 +174,7 @@ class Runner:
             if os.path.isdir(path):
                 self._clip = P.uncommitted(clip.load_clip(path, like))
             elif cfg.clip.pretrained:  # frozen from a file (rl/pretrained.py), kept beside
-                self._clip = clip.load_clip(pretrained.model_file(cfg.clip.pretrained, "clip"),
-                                            like)
+                self._clip = pretrained.load_clip(cfg.clip.pretrained, like)
                 clip.save_clip(path, self._clip)
             else:
                 if self.progress:
@@ -200,9 +199,8 @@ class Runner:
                 key = P.seed_keys(self.seeds[:1], "detect")[0]
                 source = cfg.detect.pretrained
                 if source:  # frozen from a file (rl/pretrained.py); measured as if trained
-                    params = detect.load_detector(pretrained.model_file(source, "detect"), like)
-                    metrics = detect_eval.assess(params, key, cfg.env, cfg.detect,
-                                                 cfg.eval.episodes)
+                    params, metrics = detect_eval.load_and_assess(key, cfg.env, cfg.detect,
+                                                                  cfg.eval.episodes, like)
                     steps = None
                 else:
                     if self.progress:
