@@ -130,3 +130,28 @@ def test_trained_for_lists_the_view_and_instruction_generators():
     assert t["env.task.stated_climb"] == cfg.env.task.stated_climb
     assert t["env.perception.min_pixels"] == cfg.env.perception.min_pixels
     json.dumps(t)  # a record is JSON
+
+
+def test_a_sweep_shares_pretrained_perception_and_says_so(tmp_path, smoke_config,
+                                                         smoke_detector):
+    """A sweep's shared encoders come from the files as the main job's stages do: kept in
+    its ``clip/`` and ``detect/``, the detector measured, the report naming the source."""
+    from s2d_jax.sweep.runner import Runner, perception_record
+    from s2d_jax.sweep.variants import SWEEPS
+
+    like = clip.init_for(jax.random.PRNGKey(0), smoke_config.env, smoke_config.clip)
+    enc = like.replace(text=jax.tree.map(lambda x: x - 0.5, like.text))
+    clip.save_clip(str(tmp_path / "p_clip.msgpack"), enc)
+    det_path = _record(tmp_path, smoke_config)
+    detect.save_detector(det_path, smoke_detector)
+    cfg = apply_overrides(smoke_config, {"clip.pretrained": str(tmp_path / "p_clip.msgpack"),
+                                         "detect.pretrained": det_path})
+    run_dir = tmp_path / "sweep"
+    run_dir.mkdir()
+    runner = Runner(SWEEPS["ladder"], cfg, str(run_dir), [0], resume=False, progress=False)
+    jax.tree.map(np.testing.assert_array_equal, runner.clip_params().text, enc.text)
+    jax.tree.map(np.testing.assert_array_equal, runner.detector().det, smoke_detector.det)
+    assert (run_dir / "clip").is_dir() and (run_dir / "detect").is_dir()
+    rec = perception_record(cfg, str(run_dir))
+    assert rec["trained_by"] == f"pretrained ({det_path})" and rec["steps"] is None
+    assert 0.0 <= rec["ap50"] <= 1.0 and "ground_recall" in rec
