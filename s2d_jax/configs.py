@@ -701,11 +701,16 @@ _PRESETS: dict[str, TrainConfig] = {
     # σ ~ U[0, 0.1]: trained on clean views, seeds 0-2 kept 0.4-2.0 % val_unseen SR at
     # σ = 0.1 (11-29 % at 0.05); with the noise, seed 2 kept 52.3 % at 0.1 and 57.4 % at
     # 0.05, and its clean SR was 62.5 % against 61.3 % (docs/RESULTS.md).
+    # Perception is pretrained (s2d_jax/assets/full_*, full.json: the detector 15,000 x 128
+    # views, CLIP 3,000 x 256, on one H100 in 403 s; held-out AP@0.5 0.54, grounding
+    # recall 0.76-0.81); the budgets below are what --set clip.pretrained= --set
+    # detect.pretrained= trains in the run (docs/RESULTS.md, "The full preset with shipped
+    # perception").
     "full": TrainConfig(
         env=EnvConfig(camera=CameraConfig(width=64, height=64), task=OPENFLY_TASK),
         model=ModelConfig(d_h=128, history=16, max_nodes=96),
-        clip=ClipConfig(steps=1000, batch=256),
-        detect=DetectConfig(steps=1500, batch=128, episodes=256),
+        clip=ClipConfig(steps=1000, batch=256, pretrained="full"),
+        detect=DetectConfig(steps=1500, batch=128, episodes=256, pretrained="full"),
         bc=BCConfig(steps=1000, batch=128, lr=2e-3, horizon=40, image_sigma=0.1),
         grpo=GRPOConfig(iterations=60, episodes_per_iter=32, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=60),

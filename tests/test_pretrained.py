@@ -101,18 +101,19 @@ def test_stages_load_pretrained_perception_instead_of_training(tmp_path, smoke_c
         jax.tree.map(np.testing.assert_array_equal, a, b)
 
 
-def test_the_quick_presets_shipped_perception_fits_it_and_still_detects():
-    """The files the quick preset loads exist, were made for its views and sizes, and on
-    held-out views still detect about as well as their record says: a renderer or scene
-    generator changed since they were trained fails here, not in a user's run."""
+@pytest.mark.parametrize("name", ["quick", "full"])
+def test_a_presets_shipped_perception_fits_it_and_still_detects(name):
+    """The files the quick and full presets load exist, were made for their views and sizes,
+    and on held-out views still detect about as well as their record says: a renderer or
+    scene generator changed since they were trained fails here, not in a user's run."""
     from s2d_jax.rl import detect_eval
 
-    cfg = preset("quick")
-    assert cfg.clip.pretrained == cfg.detect.pretrained == "quick"
+    cfg = preset(name)
+    assert cfg.clip.pretrained == cfg.detect.pretrained == name
     records = pretrained.check(cfg)
-    clip.load_clip(pretrained.model_file("quick", "clip"),
+    clip.load_clip(pretrained.model_file(name, "clip"),
                    clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip))
-    det = detect.load_detector(pretrained.model_file("quick", "detect"),
+    det = detect.load_detector(pretrained.model_file(name, "detect"),
                                detect.init_params(jax.random.PRNGKey(0), cfg.env, cfg.detect))
     recorded = records["detect"]["metrics"]["val_unseen/det/ap50"]
     q = detect_eval.evaluate_detector(det, jax.random.PRNGKey(3), cfg.env, cfg.detect,
