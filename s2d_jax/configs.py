@@ -451,9 +451,10 @@ class BCConfig:
     # horizon, so the steps after an expert's STOP are padding (a third of them at the
     # quick preset's horizon 40). ``chunk`` > 0 keeps ``batch`` episodes running across
     # steps instead: each step rolls every slot on for ``chunk`` actions, trains on them
-    # through the stored carries, and gives a slot whose episode ended a fresh one; an
+    # (replay "stored": through the stored carries; "recurrent": truncated BPTT from the
+    # carry the chunk started with) and gives a slot whose episode ended a fresh one; an
     # episode runs to its expert's STOP (or env.max_steps), never cut at a horizon. Needs
-    # replay "stored" and horizon 0 (rl/bc_step.py).
+    # horizon 0 (rl/bc_step.py).
     chunk: int = 0
     # Gaussian RGB noise on BC's training episodes' views (the env's traced
     # NoiseParams.image_sigma, image in [0, 1]), each episode's σ drawn from
@@ -473,10 +474,6 @@ class BCConfig:
         _at_least(self, "steps batch", 1)
         _at_least(self, "horizon schedule_steps chunk", 0)
         if self.chunk > 0:
-            _require(self.replay == "stored", "BCConfig.replay",
-                     f"'stored' with chunk={self.chunk} (streamed episodes start mid-history: "
-                     "the recurrent replay from the first frame has no first frame)",
-                     self.replay)
             _require(self.horizon == 0, "BCConfig.horizon",
                      f"0 with chunk={self.chunk} (a streamed episode runs until the expert "
                      "stops)", self.horizon)

@@ -95,15 +95,54 @@ def test_streamed_state_checkpoints_with_its_episodes(streamed, tmp_path):
 
 
 @pytest.mark.parametrize("change, field", [
-    ({"replay": "recurrent"}, "BCConfig.replay"),
     ({"horizon": 24}, "BCConfig.horizon"),
     ({"chunk": -1}, "BCConfig.chunk"),
+    ({"replay": "truncated"}, "BCConfig.replay"),
 ])
-def test_streamed_bc_needs_stored_replay_and_no_horizon(change, field):
+def test_streamed_bc_needs_no_horizon(change, field):
     base = dict(chunk=CHUNK, horizon=0, replay="stored")
     with pytest.raises(ValueError, match=field):
         BCConfig(**dict(base, **change))
-    assert dataclasses.replace(BCConfig(), **base).chunk == CHUNK
+    for replay in ("stored", "recurrent"):
+        assert dataclasses.replace(BCConfig(), **dict(base, replay=replay)).chunk == CHUNK
+
+
+def test_streamed_recurrent_bc_carries_the_replays_last_carry_on(streamed):
+    """``bc.replay=recurrent`` with ``bc.chunk``: truncated BPTT. The expert flies alone (the
+    same path as the one-shot rollout) and the policy's carry entering the second chunk is
+    the one the loss's replay of the first chunk ended with, under the parameters before
+    the update: here recomputed independently by replaying the initial parameters over the
+    one-shot rollout's first 12 observations."""
+    from s2d_jax.rl import bc
+
+    _, start, _, whole = streamed
+    cfg = dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc, replay="recurrent"))
+    trainer = make_train(cfg)
+    params = trainer.init_params(jax.random.PRNGKey(0))
+    state0 = trainer.bc_init(params, jax.random.PRNGKey(1))
+    params0 = jax.tree.map(np.asarray, state0.params)
+    state1, m1 = trainer.bc_step(state0, jax.random.fold_in(jax.random.PRNGKey(2), 0))
+    state1, m1 = jax.device_get((state1, m1))
+    lengths = np.asarray(whole.num_steps)
+    long = lengths > CHUNK
+    # The same episodes as the stored fixture's, the same live steps trained on.
+    assert m1["bc/steps"] == np.minimum(lengths, CHUNK).sum()
+    assert m1["bc/episodes"] == (~long).sum() and np.isfinite(m1["bc/loss"])
+    np.testing.assert_allclose(np.asarray(state1.stream.env_state.info.pose)[long],
+                               np.asarray(whole.transitions.pose)[CHUNK - 1][long], atol=1e-4)
+    # The carry: the policy replayed from its initial carry over the first 12 frames.
+    obs = jax.tree.map(lambda x: x[:CHUNK], whole.transitions.obs)
+    carry0 = jax.vmap(trainer.policy.initial_carry, in_axes=(None, 0))(
+        params0, jax.tree.map(lambda x: x[0], obs))
+    _, want = jax.jit(lambda p, c, o: bc.replay_from(trainer.policy, p, c, o))(params0, carry0,
+                                                                              obs)
+    got = state1.stream.policy_carry
+    assert np.all(np.asarray(got.t)[long] == CHUNK)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(jax.device_get(want))):
+        np.testing.assert_allclose(np.asarray(a)[long], np.asarray(b)[long], atol=1e-4)
+    # Ended slots start their next episode with a fresh carry.
+    assert np.all(np.asarray(got.t)[~long] == 0)
+    assert np.all(np.asarray(got.hist.valid)[~long] == 0)
 
 
 def test_select_slots_takes_new_leaves_where_picked():

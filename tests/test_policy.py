@@ -178,6 +178,39 @@ def test_stored_replay_matches_the_recurrent_one_at_rollout_params(base):
     assert np.abs(s[1:] - r[1:]).max() > 1e-3
 
 
+def test_truncated_replay_from_a_recorded_carry(base):
+    """bc.replay_from, started at step k from the carry recorded before it (its instruction
+    encoding recomputed by bc.with_instruction), reproduces the rollout's logits from k on
+    and ends with its last carry. Under other parameters its first step is the stored
+    replay's (the same carry, the same step) and its later steps are not: it recomputes
+    the history from k on, where the stored replay reads the recorded one."""
+    from s2d_jax.rl import bc
+
+    policy, params, obs, (carry0, carries, logits, _), _ = base
+    before = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b[:-1]]),
+                                    carry0, carries)
+    batch1 = lambda tree: jax.tree_util.tree_map(lambda x: x[:, None], tree)  # [T, 1, ...]
+    k = 6
+    tail = jax.tree_util.tree_map(lambda x: x[k:, None], obs)
+    start = jax.tree_util.tree_map(lambda x: x[k][None], before)  # [1, ...]
+
+    def truncated(p):
+        c = bc.with_instruction(policy, p, start, jax.tree_util.tree_map(lambda x: x[0], tail))
+        out, end = bc.replay_from(policy, p, c, tail)
+        return out[:, 0], end
+
+    out, end = _jit(truncated)(params)
+    np.testing.assert_allclose(out, logits[k:], atol=1e-4)
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[0], end),
+                                jax.tree_util.tree_map(lambda x: x[-1], carries), atol=1e-4)
+    other = jax.tree_util.tree_map(lambda x: x * 1.5, params)
+    t_other = np.asarray(_jit(truncated)(other)[0])
+    s_other = np.asarray(_jit(lambda p: bc.stored_logits(policy, p, batch1(before),
+                                                         batch1(obs))[:, 0])(other))[k:]
+    np.testing.assert_allclose(t_other[0], s_other[0], atol=1e-4)
+    assert np.abs(t_other[1:] - s_other[1:]).max() > 1e-3
+
+
 def test_agent_records_the_carry_before_its_step(base):
     """policy_agent(record_carry=True) puts the carry the step *started from* in aux."""
     from types import SimpleNamespace

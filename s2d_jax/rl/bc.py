@@ -17,16 +17,22 @@ import optax
 from s2d_jax.interface import Observation
 
 
-def replay_logits(policy, params, obs: Observation, view=None) -> jnp.ndarray:
-    """Re-run the policy over recorded observations ``[T, B, ...]`` -> logits ``[T, B, A]``.
+def with_instruction(policy, params, carry, first_obs: Observation):
+    """``carry`` [B, ...] with its instruction encoding (``instr_tok``, ``instr_mask``,
+    ``instr_emb``) recomputed under ``params`` from ``first_obs`` [B, ...]: the carry's only
+    fields that depend on the parameters at an episode's start, so the text encoder is
+    trained by every replay that starts from a recorded carry."""
+    fresh = jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, first_obs)
+    return carry.replace(instr_tok=fresh.instr_tok, instr_mask=fresh.instr_mask,
+                         instr_emb=fresh.instr_emb)
 
-    The carry is rebuilt from the first frame, so the logits are exactly those
-    the policy with ``params`` would have produced along the recorded path.
-    ``view``: the rollout's ``(aux["phi"], aux["phi_ok"])`` ``[T, B, ...]``, so the
-    parameter-free spatial encoding is not recomputed (see ``stored_logits``).
-    """
-    first = jax.tree.map(lambda x: x[0], obs)
-    carry0 = jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, first)
+
+def replay_from(policy, params, carry0, obs: Observation, view=None):
+    """Re-run the policy from ``carry0`` [B, ...] over recorded observations ``[T, B, ...]``
+    -> ``(logits [T, B, A], carry after the last step [B, ...])``, the gradient through
+    every step's carry. ``view``: the rollout's ``(aux["phi"], aux["phi_ok"])``
+    ``[T, B, ...]``, so the parameter-free spatial encoding is not recomputed (see
+    ``stored_logits``)."""
     step = jax.vmap(policy.step, in_axes=(None, 0, 0, 0))
 
     def body(carry, xs):
@@ -34,8 +40,19 @@ def replay_logits(policy, params, obs: Observation, view=None) -> jnp.ndarray:
         carry, logits, _ = step(params, carry, obs_t, view_t)
         return carry, logits.astype(jnp.float32)
 
-    _, logits = jax.lax.scan(body, carry0, (obs, view))
-    return logits
+    carry_end, logits = jax.lax.scan(body, carry0, (obs, view))
+    return logits, carry_end
+
+
+def replay_logits(policy, params, obs: Observation, view=None) -> jnp.ndarray:
+    """Re-run the policy over recorded observations ``[T, B, ...]`` -> logits ``[T, B, A]``.
+
+    The carry is rebuilt from the first frame, so the logits are exactly those
+    the policy with ``params`` would have produced along the recorded path.
+    """
+    first = jax.tree.map(lambda x: x[0], obs)
+    carry0 = jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, first)
+    return replay_from(policy, params, carry0, obs, view)[0]
 
 
 def stored_logits(policy, params, carries, obs: Observation, view=None) -> jnp.ndarray:
@@ -54,8 +71,8 @@ def stored_logits(policy, params, carries, obs: Observation, view=None) -> jnp.n
     iteration at 64×64, H 16, d_h 128 took 1.93 s with it against 2.35 s without).
     """
     t, b = obs.rgb.shape[:2]
-    fresh = jax.vmap(policy.initial_carry, in_axes=(None, 0))(
-        params, jax.tree.map(lambda x: x[0], obs))
+    fresh = with_instruction(policy, params, jax.tree.map(lambda x: x[0], carries),
+                             jax.tree.map(lambda x: x[0], obs))
     over_t = lambda x: jnp.broadcast_to(x[None], (t,) + x.shape)
     carries = carries.replace(instr_tok=over_t(fresh.instr_tok),
                               instr_mask=over_t(fresh.instr_mask),
@@ -80,12 +97,27 @@ def inflection_weights(labels: jnp.ndarray, weight) -> jnp.ndarray:
     return jnp.where(changed, jnp.asarray(weight, jnp.float32), 1.0)
 
 
-def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray,
-            carries=None, view=None, inflection_weight=1.0):
-    """Masked (weighted) mean expert NLL. labels, mask ``[T, B]``. Returns ``(loss, metrics)``.
+def nll_loss(logits: jnp.ndarray, labels: jnp.ndarray, mask: jnp.ndarray,
+             inflection_weight=1.0):
+    """Masked (weighted) mean expert NLL of ``logits`` [T, B, A]; labels, mask ``[T, B]``.
+    Returns ``(loss, metrics)``.
 
     With ``inflection_weight`` > 1 each live step weighs :func:`inflection_weights` and the
     loss is Σ w·nll / Σ w; ``bc/accuracy`` stays the unweighted per-step accuracy.
+    """
+    nll = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+    w = mask.astype(jnp.float32)
+    n = jnp.maximum(w.sum(), 1.0)
+    wl = w * inflection_weights(labels, inflection_weight)
+    loss = (nll * wl).sum() / jnp.maximum(wl.sum(), 1.0)
+    acc = ((jnp.argmax(logits, -1) == labels) * w).sum() / n
+    return loss, {"bc/loss": loss, "bc/accuracy": acc, "bc/steps": w.sum()}
+
+
+def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.ndarray,
+            carries=None, view=None, inflection_weight=1.0):
+    """:func:`nll_loss` of the policy's logits on a recorded expert trajectory.
+    Returns ``(loss, metrics)``.
 
     Without ``carries`` the policy is replayed through its carry from the first frame
     (:func:`replay_logits`, exact, T sequential steps, the gradient through the whole
@@ -97,10 +129,4 @@ def bc_loss(policy, params, obs: Observation, labels: jnp.ndarray, mask: jnp.nda
         logits = replay_logits(policy, params, obs, view)
     else:
         logits = stored_logits(policy, params, carries, obs, view)
-    nll = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
-    w = mask.astype(jnp.float32)
-    n = jnp.maximum(w.sum(), 1.0)
-    wl = w * inflection_weights(labels, inflection_weight)
-    loss = (nll * wl).sum() / jnp.maximum(wl.sum(), 1.0)
-    acc = ((jnp.argmax(logits, -1) == labels) * w).sum() / n
-    return loss, {"bc/loss": loss, "bc/accuracy": acc, "bc/steps": w.sum()}
+    return nll_loss(logits, labels, mask, inflection_weight)

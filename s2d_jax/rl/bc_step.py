@@ -13,13 +13,25 @@ Two ways to feed the expert's episodes (``BCConfig.chunk``):
   after an expert's STOP are masked padding, and an episode longer than T is cut;
 * streamed (chunk C > 0): ``batch`` episodes stay in the state (:class:`BCStream`) and
   every step rolls them on for C actions, as PureJaxRL keeps its env state across
-  updates. The policy's carry goes on with them, so the stored-carry loss sees each step
-  with the history it had; a slot whose episode ended gets a fresh episode (and fresh
-  carries) for the next step. Every episode is trained to its STOP, the only padding is
-  the rest of the chunk an episode ends in, and the updates come T / C times as often for
-  the same env steps. The carries entering a chunk were recorded under the parameters of
-  one update earlier (the rest of the chunk under the current ones): the stored-carry
-  approximation of ``bc.stored_logits``, one update staler at the chunk's first step.
+  updates. The policy's carry goes on with them, so the loss sees each step with the
+  history it had; a slot whose episode ended gets a fresh episode (and fresh carries) for
+  the next step. Every episode is trained to its STOP, the only padding is the rest of
+  the chunk an episode ends in, and the updates come T / C times as often for the same
+  env steps. Two losses:
+
+  - ``replay="stored"``: the policy runs beside the expert and its carry before every step
+    is recorded; the loss evaluates all C·B steps at once (``bc.stored_logits``), the
+    gradient through the current step only. The carries entering a chunk were recorded
+    under the parameters of one update earlier (the rest of the chunk under the current
+    ones), one update staler at the chunk's first step.
+  - ``replay="recurrent"``: truncated backpropagation through time. The expert flies
+    alone; the loss replays the policy from the carry the chunk started with (held fixed,
+    its instruction encoding recomputed) through the C steps, the gradient through every
+    carry inside the chunk, and the replay's last carry goes on to the next chunk. The
+    history buffer and DTA's relevance weights learn from the steps that read them,
+    which the stored carries never let them (docs/RESULTS.md, "BC's replay at the quick
+    size": on one H100 the recurrent replay of fresh episodes gave 8.3 points more SR
+    than the stored one at the same batch).
 """
 
 from __future__ import annotations
@@ -63,10 +75,14 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
     optimizer = bc_optimizer(b_cfg)
     stored = b_cfg.replay == "stored"
 
+    # The policy runs beside the expert in the rollout for DAgger mixing (its own actions)
+    # and for the stored replay (its carry before every step); otherwise the expert flies
+    # alone and the loss's replay is the policy's only pass.
+    runs_policy = b_cfg.dagger_beta > 0.0 or stored
+    init_carry = jax.vmap(policy.initial_carry, in_axes=(None, 0))
+
     def agent_for(params):
-        if b_cfg.dagger_beta > 0.0 or stored:
-            # The policy runs beside the expert: its own actions for DAgger mixing, its
-            # carry before every step for the stored replay.
+        if runs_policy:
             return rollout.policy_agent(policy, params, "sample",
                                         expert_preset=env_cfg.preset, beta=b_cfg.dagger_beta,
                                         record_carry=stored)
@@ -80,7 +96,10 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
             sigma = jax.random.uniform(jax.random.fold_in(key_reset, 1), (b_cfg.batch,))
             noise = NoiseParams(image_sigma=sigma * b_cfg.image_sigma)
         state0 = env_pair[1](key_reset, episodes, noise)
-        return state0, agent_for(params).init(state0), valid
+        if runs_policy:
+            return state0, agent_for(params).init(state0), valid
+        # streamed recurrent replay: the policy's carry is kept beside the expert's
+        return state0, (init_carry(params, state0.obs), agent_for(params).init(state0)), valid
 
     def make_stream(state: TrainState, key) -> TrainState:
         if not streamed:
@@ -101,32 +120,48 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
         agent = agent_for(state.params)
         if streamed:
             s = state.stream
-            roll, carry_end = rollout.unroll(env, agent, s.env_state, key_roll, horizon,
-                                             agent_carry0=(s.policy_carry, s.expert_carry),
-                                             return_carry=True)
+            roll, carry_end = rollout.unroll(
+                env, agent, s.env_state, key_roll, horizon, return_carry=True,
+                agent_carry0=(s.policy_carry, s.expert_carry) if runs_policy else s.expert_carry)
             valid = s.valid
         else:
             state0, _, valid = fresh(state.params, env_pair, key_ep, key_reset)
             roll = rollout.unroll(env, agent, state0, key_roll, horizon)
         tr = jax.lax.stop_gradient(roll.transitions)
         mask = tr.mask & valid[None, :]  # an episode without a valid route teaches nothing
-        carries = tr.aux["carry"] if stored else None
         view = (tr.aux["phi"], tr.aux["phi_ok"]) if "phi" in tr.aux else None
-        (loss, m), grads = jax.value_and_grad(
-            lambda p: bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view,
-                                 config.bc.inflection_weight),
-            has_aux=True)(state.params)
+        w_infl = config.bc.inflection_weight
+
+        def loss_fn(p):  # -> (loss, (metrics, the policy's carry after the chunk or None))
+            if streamed and not stored:
+                # Truncated BPTT: replayed from the carry the chunk started with (held
+                # fixed), the gradient through every carry inside the chunk.
+                first = jax.tree.map(lambda x: x[0], tr.obs)
+                carry0 = bc.with_instruction(policy, p, s.policy_carry, first)
+                logits, end = bc.replay_from(policy, p, carry0, tr.obs, view)
+                loss, m = bc.nll_loss(logits, tr.label, mask, w_infl)
+                return loss, (m, end)
+            carries = tr.aux["carry"] if stored else None
+            loss, m = bc.bc_loss(policy, p, tr.obs, tr.label, mask, carries, view, w_infl)
+            return loss, (m, None)
+
+        (loss, (m, replay_end)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params)
         ended = roll.final_state.done > 0.5  # [B]
         state, _ = guarded_update(optimizer, state, loss, grads)
         if streamed:
             # Ended slots restart with fresh episodes; their carries start from the updated
-            # parameters (the instruction encoding is recomputed in the loss anyway).
+            # parameters (the instruction encoding is recomputed in the loss anyway). The
+            # others go on with the carry the rollout (or, without the policy in the
+            # rollout, the loss's replay) ended the chunk with.
             env0, carry0, valid0 = fresh(state.params, env_pair, key_ep, key_reset)
             pick = lambda new, old: batch_env.select_slots(ended, new, old)
+            policy_end = carry_end[0] if runs_policy else replay_end
+            expert_end = carry_end[1] if runs_policy else carry_end
             state = state.replace(stream=BCStream(
                 env_state=pick(env0, roll.final_state),
-                policy_carry=pick(carry0[0], jax.lax.stop_gradient(carry_end[0])),
-                expert_carry=pick(carry0[1], carry_end[1]), valid=pick(valid0, valid)))
+                policy_carry=pick(carry0[0], jax.lax.stop_gradient(policy_end)),
+                expert_carry=pick(carry0[1], expert_end), valid=pick(valid0, valid)))
         state = state.replace(step=state.step + 1)
         m = dict(m, **{"bc/episodes": jnp.sum(ended & valid).astype(jnp.float32),
                        "train/grad_norm": optax.tree.norm(grads),
