@@ -153,7 +153,7 @@ BAD_VALUES = [
     ("bc.horizon", -1, "BCConfig.horizon"),
     ("bc.horizon", 500, "bc.horizon"),  # > env.max_steps (with bc.chunk=0, see below)
     ("bc.horizon", 40, "BCConfig.horizon"),  # the quick preset streams: horizon must be 0
-    ("bc.replay", "recurrent", "BCConfig.replay"),  # streamed BC needs stored carries
+    ("bc.replay", "truncated", "BCConfig.replay"),  # "recurrent" or "stored"
     ("bc.chunk", -1, "BCConfig.chunk"),
     ("grpo.iterations", 0, "GRPOConfig.iterations"),
     ("grpo.episodes_per_iter", 0, "GRPOConfig.episodes_per_iter"),
