@@ -29,9 +29,10 @@ Two ways to feed the expert's episodes (``BCConfig.chunk``):
     its instruction encoding recomputed) through the C steps, the gradient through every
     carry inside the chunk, and the replay's last carry goes on to the next chunk. The
     history buffer and DTA's relevance weights learn from the steps that read them,
-    which the stored carries never let them (docs/RESULTS.md, "BC's replay at the quick
-    size": on one H100 the recurrent replay of fresh episodes gave 8.3 points more SR
-    than the stored one at the same batch).
+    which the stored carries never let them. Measured (docs/RESULTS.md, "BC's replay at
+    the quick size"): on one H100 the recurrent replay of fresh 40-step episodes gave
+    8.3 points more SR than the stored one at the same batch; truncated at 20-action
+    chunks it gave none on a 2-core CPU, so the quick preset keeps the stored replay.
 """
 
 from __future__ import annotations
