@@ -67,6 +67,16 @@ def test_the_main_job_refuses_a_missing_pretrained_file_before_any_work(tmp_path
     assert not run_dir.exists()
 
 
+def _with_pretrained_files(tmp_path, config, encoder, detector):
+    """``config`` loading ``encoder`` and ``detector`` from files written under ``tmp_path``
+    (the detector's beside its record, made for ``config``'s views)."""
+    clip.save_clip(str(tmp_path / "p_clip.msgpack"), encoder)
+    det_path = _record(tmp_path, config)
+    detect.save_detector(det_path, detector)
+    return apply_overrides(config, {"clip.pretrained": str(tmp_path / "p_clip.msgpack"),
+                                    "detect.pretrained": det_path})
+
+
 def test_stages_load_pretrained_perception_instead_of_training(tmp_path, smoke_config,
                                                               smoke_trainer, smoke_detector):
     """clip and detect with ``pretrained`` set: the stages' checkpoints hold the files'
@@ -75,11 +85,7 @@ def test_stages_load_pretrained_perception_instead_of_training(tmp_path, smoke_c
 
     like = clip.init_for(jax.random.PRNGKey(0), smoke_config.env, smoke_config.clip)
     enc = like.replace(image=jax.tree.map(lambda x: x + 0.25, like.image))  # not the init
-    clip.save_clip(str(tmp_path / "p_clip.msgpack"), enc)
-    det_path = _record(tmp_path, smoke_config)
-    detect.save_detector(det_path, smoke_detector)
-    cfg = apply_overrides(smoke_config, {"clip.pretrained": str(tmp_path / "p_clip.msgpack"),
-                                         "detect.pretrained": det_path})
+    cfg = _with_pretrained_files(tmp_path, smoke_config, enc, smoke_detector)
     run_dir = tmp_path / "run"
     run(cfg, str(run_dir), stages=("clip", "detect"), progress=False, precompile=False,
         overlap=False, trainer=smoke_trainer)
@@ -142,11 +148,7 @@ def test_a_sweep_shares_pretrained_perception_and_says_so(tmp_path, smoke_config
 
     like = clip.init_for(jax.random.PRNGKey(0), smoke_config.env, smoke_config.clip)
     enc = like.replace(text=jax.tree.map(lambda x: x - 0.5, like.text))
-    clip.save_clip(str(tmp_path / "p_clip.msgpack"), enc)
-    det_path = _record(tmp_path, smoke_config)
-    detect.save_detector(det_path, smoke_detector)
-    cfg = apply_overrides(smoke_config, {"clip.pretrained": str(tmp_path / "p_clip.msgpack"),
-                                         "detect.pretrained": det_path})
+    cfg = _with_pretrained_files(tmp_path, smoke_config, enc, smoke_detector)
     run_dir = tmp_path / "sweep"
     run_dir.mkdir()
     runner = Runner(SWEEPS["ladder"], cfg, str(run_dir), [0], resume=False, progress=False)
@@ -154,5 +156,5 @@ def test_a_sweep_shares_pretrained_perception_and_says_so(tmp_path, smoke_config
     jax.tree.map(np.testing.assert_array_equal, runner.detector().det, smoke_detector.det)
     assert (run_dir / "clip").is_dir() and (run_dir / "detect").is_dir()
     rec = perception_record(cfg, str(run_dir))
-    assert rec["trained_by"] == f"pretrained ({det_path})" and rec["steps"] is None
+    assert rec["trained_by"] == f"pretrained ({cfg.detect.pretrained})" and rec["steps"] is None
     assert 0.0 <= rec["ap50"] <= 1.0 and "ground_recall" in rec

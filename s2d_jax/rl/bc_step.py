@@ -97,10 +97,13 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
             sigma = jax.random.uniform(jax.random.fold_in(key_reset, 1), (b_cfg.batch,))
             noise = NoiseParams(image_sigma=sigma * b_cfg.image_sigma)
         state0 = env_pair[1](key_reset, episodes, noise)
+        agent = agent_for(params)
         if runs_policy:
-            return state0, agent_for(params).init(state0), valid
-        # streamed recurrent replay: the policy's carry is kept beside the expert's
-        return state0, (init_carry(params, state0.obs), agent_for(params).init(state0)), valid
+            return state0, agent.init(state0), valid
+        # The expert flies alone: a streamed replay keeps the policy's carry beside the
+        # expert's (fresh batches replay from the first frame and need none).
+        policy_carry = init_carry(params, state0.obs) if streamed else None
+        return state0, (policy_carry, agent.init(state0)), valid
 
     def make_stream(state: TrainState, key) -> TrainState:
         if not streamed:
