@@ -449,12 +449,12 @@ class BCConfig:
     inflection_weight: float = 1.0
     # Streamed BC: 0 samples ``batch`` fresh episodes every step and rolls them out for the
     # horizon, so the steps after an expert's STOP are padding (a third of them at the
-    # quick preset's horizon 40). ``chunk`` > 0 keeps ``batch`` episodes running across
-    # steps instead: each step rolls every slot on for ``chunk`` actions, trains on them
-    # (replay "stored": through the stored carries; "recurrent": truncated BPTT from the
-    # carry the chunk started with) and gives a slot whose episode ended a fresh one; an
-    # episode runs to its expert's STOP (or env.max_steps), never cut at a horizon. Needs
-    # horizon 0 (rl/bc_step.py).
+    # quick preset's horizon 40; the gradient then runs through whole episodes).
+    # ``chunk`` > 0 keeps ``batch`` episodes running across steps instead: each step rolls
+    # every slot on for ``chunk`` actions, trains on them (replay "stored": through the
+    # stored carries; "recurrent": truncated BPTT from the carry the chunk started with) and
+    # gives a slot whose episode ended a fresh one; an episode runs to its expert's STOP (or
+    # env.max_steps), never cut at a horizon. Needs horizon 0 (rl/bc_step.py).
     chunk: int = 0
     # Gaussian RGB noise on BC's training episodes' views (the env's traced
     # NoiseParams.image_sigma, image in [0, 1]), each episode's σ drawn from
@@ -648,30 +648,25 @@ AERIALVLN_HORIZON = 200
 
 _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
-    # BC through stored carries (no sequential depth in the update). When BC still used the
-    # oracle's labels, a batch of 16 expert episodes cost about 1.2x a batch of 8 on the
-    # development machine; with the detector in every env step it costs about 1.9x on the
-    # slow Xeon (batch 8 / 16 / 32: 1.0 / 2.0 / 4.8 s a step), so a step costs about the
-    # same per episode at 8 and 16 and more at 32 (docs/RESULTS.md, "Where BC's time goes").
-    # BC streams 16 episodes in chunks of 20 actions (bc.chunk): no padding after the
-    # expert's STOP and no route cut at a horizon; on a 2-core Zen 4 a step took 0.40-0.48 s
-    # against 0.87-1.00 s for 16 fresh episodes over a 40-step horizon, so 700 streamed
-    # steps (1.4x the updates) cost about 70 % of the earlier 500, and the time saved trains
-    # the detector 1,200 steps instead of 300 (held-out AP@0.5 0.12 at 300 steps, 0.33 at
-    # 1,500; docs/RESULTS.md). GRPO runs 16 iterations. BC weighs the steps where the
-    # expert's action changes 3.2 times (inflection weighting, VLN-CE's value): on machine D
-    # over seeds 0-2, BC alone gained 4.5 points of three-split SR (12.5 -> 17.0 %) and
-    # val_unseen SR after GRPO went from 15.1 to 22.9 % (docs/RESULTS.md, "Inflection
-    # weighting"). DAgger mixing (0.3, from the start or from update 350; seed 0, weight 1)
-    # cost BC 6-8 points of val_unseen SR. The detector trains 2,400 steps: on one H100
-    # (BC rows, 3 seeds, one detector a sweep) BC with the oracle's labels reached 21.9-24.7 %
-    # three-split SR against 19.1 % with the 1,200-step detector and 21.9 % with 2,400
-    # (AP@0.5 0.30 -> 0.38, grounding recall 0.35 -> 0.54); BC's own knobs (lr, inflection
-    # weight, steps, batch) moved nothing. A detector step costs about 0.05 s on a 2-core
-    # Zen (docs/RESULTS.md, "Where the quick preset's SR is lost: the grounding"). GRPO at
-    # this size (16 x 4 x 4, or 4 x 16 x 4) moves the greedy policy by noise: on machine D
-    # it cost val_unseen 1.6-10.9 points against BC; the stage stays so that the pipeline
-    # a newcomer runs is the paper's.
+    # BC replays each expert episode through the policy's carry from its first frame (the
+    # paper's L_BC, the gradient through the history buffer and DTA), over fresh batches of
+    # 8 episodes and a 40-step horizon (it covers 90 % of the expert's train routes: p50 27
+    # actions, p90 41). On machine D (2-core AMD EPYC) a step costs 0.52 s, as one of the
+    # earlier 16 streamed episodes through stored carries did (0.49 s), and over seeds 0-2
+    # val_unseen SR after GRPO went from 14.1-25.0 % (mean 19.3) to 23.4-26.6 % (mean 25.5),
+    # BC alone from a mean of 20.3 to 25.5 %. The stored carries cut the gradient at every
+    # step, so the history and DTA never learned what to keep: on one H100 the recurrent
+    # replay of 16 episodes gave BC 8.3 points more SR over the three splits; truncated at
+    # 20-action streamed chunks it gave none on machine D; 500 steps instead of 700 cost
+    # val_unseen SR (21.9 and 17.2 % for seeds 0 and 1) and saved about 1.5 minutes
+    # (docs/RESULTS.md, "Recurrent BC in the quick preset"). The detector trains 2,400
+    # steps when not pretrained (AP@0.5 0.30 at 1,200, 0.38 at 2,400 on one H100); a
+    # detector step costs about 0.05 s on a 2-core Zen. BC weighs the steps where the
+    # expert's action changes 3.2 times (inflection weighting, VLN-CE's value: +4.5 points
+    # of BC's three-split SR with the stored replay, "Inflection weighting"). DAgger mixing
+    # (0.3) cost BC 6-8 points of val_unseen SR. GRPO at this size (16 x 4 x 4) moves the
+    # greedy policy by noise (-6.3 to +6.3 points of val_unseen against BC over seeds 0-2);
+    # the stage stays so that the pipeline a newcomer runs is the paper's.
     # Perception is pretrained, as the paper's CLIP and detectors are: the clip and detect
     # stages load s2d_jax/assets/quick_*.msgpack (quick.json says how they were made: the
     # detector 10,000 x 64 views, CLIP 600 x 128, on the 2-core machine D) instead of
@@ -683,7 +678,7 @@ _PRESETS: dict[str, TrainConfig] = {
         clip=ClipConfig(steps=150, batch=64, pretrained="quick"),
         detect=DetectConfig(steps=2400, batch=32, episodes=64,  # episodes = eval.episodes
                             pretrained="quick"),
-        bc=BCConfig(steps=700, batch=16, lr=3e-3, chunk=20, replay="stored",
+        bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40, replay="recurrent",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40, eval_every=4),

@@ -152,7 +152,7 @@ BAD_VALUES = [
     ("bc.image_sigma", -0.05, "BCConfig.image_sigma"),
     ("bc.horizon", -1, "BCConfig.horizon"),
     ("bc.horizon", 500, "bc.horizon"),  # > env.max_steps (with bc.chunk=0, see below)
-    ("bc.horizon", 40, "BCConfig.horizon"),  # the quick preset streams: horizon must be 0
+    ("bc.horizon", 40, "BCConfig.horizon"),  # streamed (chunk 20, below): horizon must be 0
     ("bc.replay", "truncated", "BCConfig.replay"),  # "recurrent" or "stored"
     ("bc.chunk", -1, "BCConfig.chunk"),
     ("grpo.iterations", 0, "GRPOConfig.iterations"),
@@ -183,9 +183,9 @@ BAD_VALUES = [
 
 @pytest.mark.parametrize("key, value, where", BAD_VALUES)
 def test_every_ranged_field_is_checked_when_set(key, value, where):
-    # bc.horizon's own range is checked on fresh-batch BC (chunk 0): with the quick preset's
-    # streamed BC any non-zero horizon is refused first (the rows above say so).
-    base = {"bc.chunk": 0} if (key, value) == ("bc.horizon", 500) else {}
+    # The quick preset's BC samples fresh batches (chunk 0), where bc.horizon's own range
+    # applies; streamed BC (chunk > 0) refuses any non-zero horizon (the rows above say so).
+    base = {"bc.chunk": 20} if (key, value) == ("bc.horizon", 40) else {}
     with pytest.raises(ValueError) as err:
         apply_overrides(preset("quick"), {**base, key: value})
     msg = str(err.value)
@@ -200,8 +200,8 @@ def test_the_valid_values_pass():
         "reward.rho_v": 1.0, "reward.lam_s": 0.0, "eval.splits": "train",
         "model.key_frames": 8, "model.prompt_len": 2 + 8 * (6 + 3 * 4)})
     assert cfg.grpo.group_size == 2 and cfg.eval.splits == ("train",)
-    # the smallest streamed chunk (the quick preset streams BC: horizon 0, stored replay)
-    assert apply_overrides(preset("quick"), {"bc.chunk": 1}).bc.chunk == 1
+    # the smallest streamed chunk (streamed BC needs horizon 0)
+    assert apply_overrides(preset("quick"), {"bc.chunk": 1, "bc.horizon": 0}).bc.chunk == 1
 
 
 def test_the_main_job_rejects_bad_values_before_any_work(tmp_path, capsys):

@@ -447,10 +447,10 @@ def test_bad_grpo_config_never_reaches_the_trainer():
 
 
 def test_stored_bc_step_has_the_recurrent_signature(trainer, bc_run):
-    """bc.replay="stored" (the quick preset's BC, streamed there: tests/test_bc_stream.py)
+    """bc.replay="stored" (the aerialvln preset's BC, streamed there: tests/test_bc_stream.py)
     traces to a step with the same state and metrics as the recurrent one; its logits equal
     the recurrent replay's at the rollout's parameters (tests/test_policy.py, stored replay)
-    and the quick preset runs it end to end."""
+    and the aerialvln_smoke preset runs it end to end (tests/test_aerialvln.py)."""
     stored = make_train(dataclasses.replace(CFG, bc=dataclasses.replace(CFG.bc,
                                                                         replay="stored")))
     state = stored.bc_init(bc_run[0], jax.random.PRNGKey(1), bc_run[1].perception)

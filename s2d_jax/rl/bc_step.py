@@ -32,7 +32,9 @@ Two ways to feed the expert's episodes (``BCConfig.chunk``):
     which the stored carries never let them. Measured (docs/RESULTS.md, "BC's replay at
     the quick size"): on one H100 the recurrent replay of fresh 40-step episodes gave
     8.3 points more SR than the stored one at the same batch; truncated at 20-action
-    chunks it gave none on a 2-core CPU, so the quick preset keeps the stored replay.
+    chunks it gave none on a 2-core CPU. The quick preset therefore replays fresh batches
+    (8 episodes over 40 steps, the cost of a 16-episode streamed stored step there);
+    the aerialvln preset streams through stored carries, its routes being 141 actions.
 """
 
 from __future__ import annotations
