@@ -201,5 +201,10 @@ def policy_step_batched(policy: S2DPolicy, params, carry: PolicyCarry, obs: Obse
     return jax.vmap(policy.step, in_axes=(None, 0, 0))(params, carry, obs)
 
 
+def initial_carry_batched(policy: S2DPolicy, params, obs: Observation) -> PolicyCarry:
+    """vmap of ``policy.initial_carry`` over a leading batch axis of obs (params shared)."""
+    return jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, obs)
+
+
 def param_count(params) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))

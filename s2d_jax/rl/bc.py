@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from s2d_jax.interface import Observation
+from s2d_jax.models.policy import initial_carry_batched
 
 
 def with_instruction(policy, params, carry, first_obs: Observation):
@@ -22,7 +23,7 @@ def with_instruction(policy, params, carry, first_obs: Observation):
     ``instr_emb``) recomputed under ``params`` from ``first_obs`` [B, ...]: the carry's only
     fields that depend on the parameters at an episode's start, so the text encoder is
     trained by every replay that starts from a recorded carry."""
-    fresh = jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, first_obs)
+    fresh = initial_carry_batched(policy, params, first_obs)
     return carry.replace(instr_tok=fresh.instr_tok, instr_mask=fresh.instr_mask,
                          instr_emb=fresh.instr_emb)
 
@@ -51,7 +52,7 @@ def replay_logits(policy, params, obs: Observation, view=None) -> jnp.ndarray:
     the policy with ``params`` would have produced along the recorded path.
     """
     first = jax.tree.map(lambda x: x[0], obs)
-    carry0 = jax.vmap(policy.initial_carry, in_axes=(None, 0))(params, first)
+    carry0 = initial_carry_batched(policy, params, first)
     return replay_from(policy, params, carry0, obs, view)[0]
 
 

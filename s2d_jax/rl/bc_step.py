@@ -47,6 +47,7 @@ import optax
 from flax import struct
 
 from s2d_jax.configs import BCConfig, NoiseParams, TrainConfig
+from s2d_jax.models.policy import initial_carry_batched
 from s2d_jax.rl import batch_env, bc, rollout
 from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
 
@@ -82,7 +83,6 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
     # and for the stored replay (its carry before every step); otherwise the expert flies
     # alone and the loss's replay is the policy's only pass.
     runs_policy = b_cfg.dagger_beta > 0.0 or stored
-    init_carry = jax.vmap(policy.initial_carry, in_axes=(None, 0))
 
     def agent_for(params):
         if runs_policy:
@@ -104,7 +104,7 @@ def make_bc_step(config: TrainConfig, env_for: Callable, policy) -> tuple[Callab
             return state0, agent.init(state0), valid
         # The expert flies alone: a streamed replay keeps the policy's carry beside the
         # expert's (fresh batches replay from the first frame and need none).
-        policy_carry = init_carry(params, state0.obs) if streamed else None
+        policy_carry = initial_carry_batched(policy, params, state0.obs) if streamed else None
         return state0, (policy_carry, agent.init(state0)), valid
 
     def make_stream(state: TrainState, key) -> TrainState:
