@@ -658,7 +658,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # step, so the history and DTA never learned what to keep: on one H100 the recurrent
     # replay of 16 episodes gave BC 8.3 points more SR over the three splits; truncated at
     # 20-action streamed chunks it gave none on machine D; 500 steps instead of 700 cost
-    # val_unseen SR (21.9 and 17.2 % for seeds 0 and 1) and saved about 1.5 minutes
+    # val_unseen SR (17.2-23.4 %, mean 20.8, seeds 0-2) and saved 1.5-2 minutes
     # (docs/RESULTS.md, "Recurrent BC in the quick preset"). The detector trains 2,400
     # steps when not pretrained (AP@0.5 0.30 at 1,200, 0.38 at 2,400 on one H100); a
     # detector step costs about 0.05 s on a 2-core Zen. BC weighs the steps where the
