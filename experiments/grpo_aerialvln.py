@@ -25,4 +25,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from experiments.host_memory import reexec_with_huge_pages
+
+    reexec_with_huge_pages()  # XLA:CPU's per-step buffers on huge pages (host_memory.py)
     sys.exit(main())

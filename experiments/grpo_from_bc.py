@@ -117,4 +117,7 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
 
 
 if __name__ == "__main__":
+    from experiments.host_memory import reexec_with_huge_pages
+
+    reexec_with_huge_pages()  # XLA:CPU's per-step buffers on huge pages (host_memory.py)
     sys.exit(main())
