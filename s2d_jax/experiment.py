@@ -210,12 +210,18 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
                              if config.perception == "learned" else None),
         "params0": lambda: trainer.init_params(k_init),
     }
-    built = _side_by_side(setup, 4 if overlap else 1)
-    val_small, clip_like, det_like, params0 = (built[k] for k in setup)
     pre = Precompiler(precompile, workers=host_threads() if overlap else 1)
     try:
+        # The BC step, the first program the stages call and one of the largest, compiles
+        # from its arguments' shapes alone, beside the setup below (on a 2-core CPU the
+        # setup's small compiles leave a core to spare).
+        if _unfinished(ckpts, stages, "bc", config.bc.steps):
+            pre.submit("bc", trainer.bc_step, lambda: _bc_step_shapes(trainer, config, k_init,
+                                                                      k_bc))
+        built = _side_by_side(setup, 4 if overlap else 1)
+        val_small, clip_like, det_like, params0 = (built[k] for k in setup)
         _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, det_like,
-                         val_small, (k_bc, k_grpo, k_eval))
+                         val_small, (k_grpo, k_eval))
         return _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre,
                            val_small, clip_like, det_like, params0,
                            (k_clip, k_det, k_bc, k_grpo, k_eval), overlap,
@@ -243,18 +249,30 @@ def _side_by_side(jobs: dict, workers: int) -> dict:
         return {k: f.result() for k, f in futures.items()}
 
 
+def _unfinished(ckpts, stages, stage: str, total: int) -> bool:
+    """Whether this call runs iterations of ``stage`` (requested, fewer than ``total`` saved)."""
+    return stage in stages and (ckpts[stage].latest_step() or 0) < total
+
+
+def _bc_step_shapes(trainer, config, k_init, k_bc) -> tuple:
+    """The BC step's arguments, ``(state, key)``, as shapes (``jax.eval_shape`` traces the
+    initial parameters, the detector's and ``bc_init``, and computes nothing): the same
+    shapes and dtypes as the arguments of the stage's first call, so compiling for them
+    fills the cache that call reads."""
+    params = jax.eval_shape(trainer.init_params, k_init)
+    det = (jax.eval_shape(lambda k: detect.init_params(k, config.env, config.detect),
+                          jax.random.PRNGKey(0)) if config.perception == "learned" else None)
+    return (jax.eval_shape(trainer.bc_init, params, k_bc, det),
+            jax.eval_shape(lambda k: jax.random.fold_in(k, 0), k_bc))
+
+
 def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, clip_like,
                      det_like, val_small, keys) -> None:
-    """Queue, in the order the stages need them, the steps the run will call."""
-    k_bc, k_grpo, k_eval = keys
+    """Queue, in the order the stages need them, the steps after BC the run will call."""
+    k_grpo, k_eval = keys
     knobs = grpo_knobs(config)
-    unfinished = lambda s, total: s in stages and (ckpts[s].latest_step() or 0) < total
-    bc_left, grpo_left = unfinished("bc", config.bc.steps), unfinished("grpo",
-                                                                       config.grpo.iterations)
-    if bc_left:
-        pre.submit("bc", trainer.bc_step,
-                   lambda: (trainer.bc_init(params0, k_bc, det_like),
-                            jax.random.fold_in(k_bc, 0)))
+    bc_left = _unfinished(ckpts, stages, "bc", config.bc.steps)
+    grpo_left = _unfinished(ckpts, stages, "grpo", config.grpo.iterations)
     if bc_left or grpo_left:
         pre.submit("quick_eval", trainer.evaluate_rollout,
                    lambda: (params0, val_small, k_eval, det_like))

@@ -184,18 +184,23 @@ def test_precompiler_compiles_ahead_and_reraises_in_the_caller(caplog):
     from s2d_jax.experiment import Precompiler
 
     f = jax.jit(lambda x: jnp.tanh(x) * 3.0 - 1.0)
+    h = jax.jit(lambda x: jnp.sin(x) + 1.0)
     bad = jax.jit(lambda x: x @ x)
     pre = Precompiler(True)
     pre.submit("f", f, lambda: (jnp.ones(5),))
+    # shapes alone, as the main job's BC step is compiled before its arguments exist
+    pre.submit("h", h, lambda: (jax.ShapeDtypeStruct((5,), jnp.float32),))
     pre.submit("bad", bad, lambda: (jnp.ones((2, 3)),))  # [2, 3] @ [2, 3]: shapes mismatch
     pre.wait("f")
+    pre.wait("h")
     with jax.log_compiles(True), caplog.at_level("WARNING"):
         f(jnp.ones(5)).block_until_ready()  # compiled in the thread: this call reuses it
+        h(jax.jit(jnp.cos)(jnp.ones(5))).block_until_ready()  # so does this (the cos compiles)
         g = jax.jit(lambda x: x + 2.0)
         g(jnp.ones(5)).block_until_ready()  # a control that does compile
     compiled = [r.getMessage() for r in caplog.records if "Finished XLA compilation" in
                 r.getMessage()]
-    assert len(compiled) == 1 and "<lambda>" in compiled[0], compiled
+    assert len(compiled) == 2 and "cos" in compiled[0] and "<lambda>" in compiled[1], compiled
     with pytest.raises(TypeError, match="dot_general"):
         pre.wait("bad")
     pre.wait("bad")  # already collected: a no-op
@@ -301,3 +306,21 @@ def test_oracle_row_is_the_policy_under_oracle_perception(full_run, config, smok
     for m in ("sr", "osr", "steps", "episodes"):
         assert got[m] == want[m], (m, got, want)
     assert got["ne"] == pytest.approx(want["ne"], abs=2e-3)
+
+
+def test_the_bc_step_is_compiled_for_the_shapes_of_its_first_call(smoke_trainer, config):
+    """The main job compiles the BC step from ``jax.eval_shape`` shapes before the initial
+    parameters exist; a shape, dtype or weak type that differed from the first call's
+    arguments would compile the step a second time in the stage."""
+    from s2d_jax.experiment import _bc_step_shapes, stage_keys
+    from s2d_jax.rl import detect
+
+    _, k_init, k_bc, *_ = stage_keys(0)
+    shapes = _bc_step_shapes(smoke_trainer, config, k_init, k_bc)
+    det = detect.init_params(jax.random.PRNGKey(0), config.env, config.detect)
+    real = (smoke_trainer.bc_init(smoke_trainer.init_params(k_init), k_bc, det),
+            jax.random.fold_in(k_bc, 0))
+    avals = lambda tree: [(x.shape, x.dtype, x.weak_type) for x in jax.tree.leaves(tree)]
+    assert jax.tree.structure(shapes) == jax.tree.structure(real)
+    assert avals(shapes) == avals(jax.tree.map(jax.typeof, real))
+    assert len(avals(real)) > 50  # the whole train state: parameters, optimiser, detector

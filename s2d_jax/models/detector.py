@@ -188,7 +188,7 @@ def init_detector(key, cfg: DetectConfig, vocab_size: int, image_hw: tuple[int, 
     # flax draws each parameter from fold_in(key, its name); under the threefry PRNG every
     # draw is a hash circuit of its own for XLA to compile (about 10 s on 2 CPU cores here),
     # an RngBitGenerator ("rbg") key is one instruction. The draw stays a function of key.
-    seed = int(jax.random.randint(key, (), 0, jnp.iinfo(jnp.int32).max))
+    seed = jax.random.randint(key, (), 0, jnp.iinfo(jnp.int32).max)
     k_d, k_g = jax.random.split(jax.random.key(seed, impl="rbg"))
     det = jax.jit(DetectorNet(cfg.width).init)(k_d, jnp.zeros((*image_hw, 3)))
     ground = jax.jit(GroundingHead(vocab_size, cfg.d_ground).init)(
