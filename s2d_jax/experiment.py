@@ -213,13 +213,22 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     pre = Precompiler(precompile, workers=host_threads() if overlap else 1)
     try:
         # The BC step, the first program the stages call and one of the largest, compiles
-        # from its arguments' shapes alone, beside the setup below (on a 2-core CPU the
-        # setup's small compiles leave a core to spare).
-        if _unfinished(ckpts, stages, "bc", config.bc.steps):
-            pre.submit("bc", trainer.bc_step, lambda: _bc_step_shapes(trainer, config, k_init,
-                                                                      k_bc))
+        # from its arguments' shapes alone. With ``overlap`` it starts beside the setup
+        # (the full preset on an H200: BC's stage 180 -> 124 s, the run 4 min 55 s -> 4 min
+        # 34 s); on a 2-core CPU it waits for the setup, whose compiles already keep both
+        # cores busy (there the earlier start made the setup and the perception stages 51 s
+        # longer and BC 26 s shorter; docs/PERFORMANCE.md).
+        def submit_bc():
+            if _unfinished(ckpts, stages, "bc", config.bc.steps):
+                pre.submit("bc", trainer.bc_step,
+                           lambda: _bc_step_shapes(trainer, config, k_init, k_bc))
+
+        if overlap:
+            submit_bc()
         built = _side_by_side(setup, 4 if overlap else 1)
         val_small, clip_like, det_like, params0 = (built[k] for k in setup)
+        if not overlap:
+            submit_bc()
         _submit_compiles(pre, trainer, config, stages, ckpts, params0, clip_like, det_like,
                          val_small, (k_grpo, k_eval))
         return _run_stages(config, run_dir, stages, progress, logger, trainer, ckpts, pre,
