@@ -15,13 +15,12 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; with its pretrained perception "
-                       "seeds 0-2 took 12 min 10 s to 13 min 01 s on a 2-core EPYC and gave "
-                       "val_unseen SR 14.1-25.0 %, BC alone 17.2-23.4 %; docs/RESULTS.md)",
-             "full": "one GPU (learned perception, climb stated: 4 min 36 s to 5 min 23 s "
-                     "on an H100; seeds 0-2 with BC on clean views: val_unseen SR "
-                     "56.2-61.3 %; seed 2 with BC under image noise: 62.5 %; "
-                     "docs/RESULTS.md)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; seeds 0-2 took 11 min 34 s to "
+                       "12 min 40 s on a 2-core EPYC and gave val_unseen SR 23.4-26.6 %, "
+                       "BC alone 20.3-29.7 %; docs/RESULTS.md)",
+             "full": "one GPU (shipped perception: seed 0 alone took 4 min 34 s and 4 min "
+                     "55 s on an H200, val_unseen SR 51.2 and 48.0 %; seeds 0-2 side by "
+                     "side on an H100: 53.5-56.6 %; docs/RESULTS.md)",
              "smoke": "the tests",
              "aerialvln": "one GPU (aerialvln-synth, long horizons; experiments.grpo_aerialvln)",
              "aerialvln_smoke": "a 2-core CPU smoke of the aerialvln pipeline (under 3 "
