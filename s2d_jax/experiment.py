@@ -206,8 +206,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         "val_small": lambda: splits.make_split("val_unseen", min(32, config.eval.episodes),
                                                env_cfg),
         "clip_like": lambda: clip.init_for(jax.random.PRNGKey(0), env_cfg, config.clip),
-        "det_like": lambda: (detect.init_params(jax.random.PRNGKey(0), env_cfg, config.detect)
-                             if config.perception == "learned" else None),
+        "det_like": lambda: _det_like(config, jax.random.PRNGKey(0)),
         "params0": lambda: trainer.init_params(k_init),
     }
     pre = Precompiler(precompile, workers=host_threads() if overlap else 1)
@@ -216,7 +215,7 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
         # from its arguments' shapes alone. With ``overlap`` it starts beside the setup
         # (the full preset on an H200: BC's stage 180 -> 124 s, the run 4 min 55 s -> 4 min
         # 34 s); on a 2-core CPU it waits for the setup, whose compiles already keep both
-        # cores busy (there the earlier start made the setup and the perception stages 51 s
+        # cores busy (there the earlier start made the setup and the perception stages 62 s
         # longer and BC 26 s shorter; docs/PERFORMANCE.md).
         def submit_bc():
             if _unfinished(ckpts, stages, "bc", config.bc.steps):
@@ -263,14 +262,21 @@ def _unfinished(ckpts, stages, stage: str, total: int) -> bool:
     return stage in stages and (ckpts[stage].latest_step() or 0) < total
 
 
+def _det_like(config, key):
+    """Fresh detector parameters (the structure learned perception loads or trains into);
+    None with oracle perception."""
+    if config.perception != "learned":
+        return None
+    return detect.init_params(key, config.env, config.detect)
+
+
 def _bc_step_shapes(trainer, config, k_init, k_bc) -> tuple:
     """The BC step's arguments, ``(state, key)``, as shapes (``jax.eval_shape`` traces the
     initial parameters, the detector's and ``bc_init``, and computes nothing): the same
     shapes and dtypes as the arguments of the stage's first call, so compiling for them
     fills the cache that call reads."""
     params = jax.eval_shape(trainer.init_params, k_init)
-    det = (jax.eval_shape(lambda k: detect.init_params(k, config.env, config.detect),
-                          jax.random.PRNGKey(0)) if config.perception == "learned" else None)
+    det = jax.eval_shape(lambda k: _det_like(config, k), jax.random.PRNGKey(0))
     return (jax.eval_shape(trainer.bc_init, params, k_bc, det),
             jax.eval_shape(lambda k: jax.random.fold_in(k, 0), k_bc))
 
