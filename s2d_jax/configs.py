@@ -530,9 +530,17 @@ class EvalConfig:
     # the gap the detector costs it. One more evaluation program to compile: on in the GPU
     # presets and the tests' smoke, off by default (and in quick, for its 2-core budget).
     oracle_row: bool = False
+    # Evaluate the policy rows in blocks of this many episodes (0: each split at once). A
+    # block the size of the in-training evaluation's episodes (min(32, episodes)) runs its
+    # already compiled program: on a 2-core CPU that saves the final evaluation's own
+    # compile (about 25 s of CPU in the quick preset); on a GPU one call per split is faster.
+    block: int = 0
 
     def __post_init__(self):
         _at_least(self, "episodes", 1)
+        _at_least(self, "block", 0)
+        _require(self.block == 0 or self.episodes % self.block == 0, "EvalConfig.block",
+                 f"0 or a divisor of EvalConfig.episodes ({self.episodes})", self.block)
         _require(isinstance(self.splits, tuple) and len(self.splits) > 0, "EvalConfig.splits",
                  "a non-empty tuple of split names", self.splits)
         for name in self.splits:
@@ -682,7 +690,7 @@ _PRESETS: dict[str, TrainConfig] = {
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40, eval_every=4),
-        eval=EvalConfig(episodes=64),
+        eval=EvalConfig(episodes=64, block=32),  # blocks: the quick evaluation's program
         log_every=25, eval_every=175, checkpoint_every=175,
     ),
     # One GPU (learned perception; 4 min 36 s and 5 min 23 s on two fresh H100 machines,

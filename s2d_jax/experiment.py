@@ -23,6 +23,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -303,8 +304,12 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
             return (splits.make_split(split, config.eval.episodes, config.env),
                     jax.random.fold_in(k_eval, splits.SPLITS.index(split)))
 
-        pre.submit("eval", trainer.evaluate_rollout,
-                   lambda: (params0, *eval_args(), det_like))
+        block = config.eval.block
+        if not (block == val_small.start_pose.shape[0] and (bc_left or grpo_left)):
+            # (else the blocks are the quick evaluation's shapes, compiled above)
+            take = lambda e: jax.tree.map(lambda x: x[:block], e) if block else e
+            pre.submit("eval", trainer.evaluate_rollout,
+                       lambda: (params0, take(eval_args()[0]), eval_args()[1], det_like))
         pre.submit("baselines", trainer.evaluate_baselines, eval_args)
         if oracle_row(config):
             pre.submit("eval_oracle", trainer.evaluate_oracle, lambda: (params0, *eval_args()))
@@ -517,14 +522,27 @@ def evaluate_all(trainer, config: TrainConfig, params, bc_params, key, progress=
     if oracle_row(config):
         results["oracle_perception"] = {}
     rollouts = {}
+    block = config.eval.block
+
+    def policy_rows(p, episodes, k):
+        """(per-episode metrics [B], the rollout) of the greedy policy ``p``; with
+        ``eval.block`` one call per block of episodes (block b under ``fold_in(k, b)``), the
+        rollout then of the first block only (what the plots draw from)."""
+        if not block:
+            return trainer.evaluate_rollout(p, episodes, k, perception)
+        parts = [trainer.evaluate_rollout(
+            p, jax.tree.map(lambda x, b=b: x[b * block:(b + 1) * block], episodes),
+            jax.random.fold_in(k, b), perception) for b in range(config.eval.episodes // block)]
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *[q[0] for q in parts]), parts[0][1]
+
     for split in tqdm(list(config.eval.splits), desc="eval", disable=not progress):
         episodes = splits.make_split(split, config.eval.episodes, config.env)
         k = jax.random.fold_in(key, splits.SPLITS.index(split))
-        per, roll = trainer.evaluate_rollout(params, episodes, k, perception)
+        per, roll = policy_rows(params, episodes, k)
         rollouts[split] = (episodes, per, roll)
         results[split] = summarize(jax.device_get(per))
         results["baselines"]["bc"][split] = summarize(
-            jax.device_get(trainer.evaluate_rollout(bc_params, episodes, k, perception)[0]))
+            jax.device_get(policy_rows(bc_params, episodes, k)[0]))
         for name, per_b in jax.device_get(trainer.evaluate_baselines(episodes, k)).items():
             results["baselines"][name][split] = summarize(per_b)
         if oracle_row(config):

@@ -15,6 +15,10 @@ import sys
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The entry points run XLA:CPU at LLVM level 1 (s2d_jax/compile_options.py); the suite and the
+# entry points it starts as subprocesses keep XLA's default, so that the persistent cache
+# below, whose keys include the flags, stays valid between runs.
+os.environ.setdefault("S2D_CPU_OPT_LEVEL", "0")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -171,6 +171,8 @@ BAD_VALUES = [
     ("grpo.replay", "parallel", "GRPOConfig.replay"),
     ("grpo.eval_every", 0, "GRPOConfig.eval_every"),
     ("eval.episodes", 0, "EvalConfig.episodes"),
+    ("eval.block", -1, "EvalConfig.block"),
+    ("eval.block", 24, "EvalConfig.block"),  # the quick preset's 64 episodes: not a divisor
     ("eval.splits", "val_unseen,nosuch", "EvalConfig.splits"),
     ("eval.splits", "test,test", "EvalConfig.splits"),
     ("reward.lam_s", -0.1, "RewardParams.lam_s"),

@@ -82,6 +82,48 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     assert trainer.traces["evaluate_rollout"] == 1
 
 
+def test_final_evaluation_in_blocks_equals_one_call(trainer, bc_run, val_unseen):
+    """``eval.block``: evaluate_all runs each split in blocks of the compiled batch size
+    (no new evaluation program) and gets, episode for episode, what one call over the
+    whole split gets: the noiseless greedy evaluation draws nothing from its key, so the
+    blocks' keys (fold_in(k, b)) change nothing."""
+    from s2d_jax.experiment import evaluate_all
+
+    _, state, _ = bc_run
+    n = CFG.eval.episodes
+    eps = jax.tree.map(lambda x: x[:n], val_unseen)
+    jax.block_until_ready(trainer.evaluate_rollout(state.params, eps, jax.random.PRNGKey(0),
+                                                   state.perception))  # the block's program
+    key = jax.random.PRNGKey(11)
+    blocked = dataclasses.replace(CFG, eval=dataclasses.replace(CFG.eval, episodes=2 * n,
+                                                                block=n))
+    whole = dataclasses.replace(blocked, eval=dataclasses.replace(blocked.eval, block=0))
+    with count_compiles() as compiles:
+        res_b, roll_b = evaluate_all(trainer, blocked, state.params, params0_like(state), key,
+                                     False, state.perception)
+    assert compiles["jit(evaluate_rollout)"] == 0, dict(compiles)
+    res_w, roll_w = evaluate_all(trainer, whole, state.params, params0_like(state), key,
+                                 False, state.perception)
+    for row_b, row_w in ((res_b["val_unseen"], res_w["val_unseen"]),
+                         (res_b["baselines"]["bc"]["val_unseen"],
+                          res_w["baselines"]["bc"]["val_unseen"])):
+        assert row_b["episodes"] == row_w["episodes"] == 2 * n
+        for k in ("sr", "ne", "osr", "spl"):
+            np.testing.assert_allclose(row_b[k], row_w[k], rtol=1e-5, atol=1e-4)
+    # the per-episode metrics the plots read: the first block's rollout, the same paths
+    per_b, per_w = roll_b["val_unseen"][1], roll_w["val_unseen"][1]
+    np.testing.assert_allclose(per_b["ne"], per_w["ne"], rtol=1e-5, atol=1e-4)
+    assert roll_b["val_unseen"][2].num_steps.shape == (n,)
+    np.testing.assert_array_equal(roll_b["val_unseen"][2].num_steps,
+                                  roll_w["val_unseen"][2].num_steps[:n])
+
+
+def params0_like(state):
+    """A second parameter set for the BC row: the state's, every leaf scaled by 0.5 (its
+    greedy paths differ from the trained policy's)."""
+    return jax.tree.map(lambda x: x * 0.5, state.params)
+
+
 def test_evaluation_counts_the_steps_loc_acted(trainer, bc_run, val_unseen):
     """The per-episode LOC counts of the evaluation (rl/evaluation.py, loc_activity) are the
     live steps of its own rollout whose policy internals say I_loc fired / LOC acted,
