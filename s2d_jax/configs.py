@@ -662,7 +662,10 @@ _PRESETS: dict[str, TrainConfig] = {
     # actions, p90 41). On machine D (2-core AMD EPYC) a step costs 0.52 s, as one of the
     # earlier 16 streamed episodes through stored carries did (0.49 s), and over seeds 0-2
     # val_unseen SR after GRPO went from 14.1-25.0 % (mean 19.3) to 23.4-26.6 % (mean 25.5),
-    # BC alone from a mean of 20.3 to 25.5 %. The stored carries cut the gradient at every
+    # BC alone from a mean of 20.3 to 25.5 %. That margin is within float order: the same
+    # seeds under XLA:CPU's LLVM level 1 gave BC 25.0 / 15.6 / 23.4 % (seed 1 from 29.7), so
+    # one seed's SR moves by up to 14 points with the order of its sums (docs/RESULTS.md,
+    # "quick at LLVM level 1"). The stored carries cut the gradient at every
     # step, so the history and DTA never learned what to keep: on one H100 the recurrent
     # replay of 16 episodes gave BC 8.3 points more SR over the three splits; truncated at
     # 20-action streamed chunks it gave none on machine D; 500 steps instead of 700 cost
@@ -672,9 +675,12 @@ _PRESETS: dict[str, TrainConfig] = {
     # detector step costs about 0.05 s on a 2-core Zen. BC weighs the steps where the
     # expert's action changes 3.2 times (inflection weighting, VLN-CE's value: +4.5 points
     # of BC's three-split SR with the stored replay, "Inflection weighting"). DAgger mixing
-    # (0.3) cost BC 6-8 points of val_unseen SR. GRPO at this size (16 x 4 x 4) moves the
-    # greedy policy by noise (-6.3 to +6.3 points of val_unseen against BC over seeds 0-2);
-    # the stage stays so that the pipeline a newcomer runs is the paper's.
+    # (0.3) cost BC 6-8 points of val_unseen SR. GRPO at this size moves the greedy policy
+    # by noise, and lately down: 16 x (4 x 4) gave -6.3 to +6.3 points of val_unseen
+    # against BC over seeds 0-2, then -14.1 on seed 0 under XLA:CPU's level-1 float order
+    # (its KL to BC 0.07-0.10 by iteration 12); 8 iterations gave -6.2, -3.1 and +1.6 on
+    # seeds 0-2 (docs/RESULTS.md, "quick at LLVM level 1"). The stage stays, halved, so
+    # that the pipeline a newcomer runs is the paper's; its effect is measured at full.
     # Perception is pretrained, as the paper's CLIP and detectors are: the clip and detect
     # stages load s2d_jax/assets/quick_*.msgpack (quick.json says how they were made: the
     # detector 10,000 x 64 views, CLIP 600 x 128, on the 2-core machine D) instead of
@@ -688,8 +694,8 @@ _PRESETS: dict[str, TrainConfig] = {
                             pretrained="quick"),
         bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40, replay="recurrent",
                     inflection_weight=3.2),
-        grpo=GRPOConfig(iterations=16, episodes_per_iter=4, group_size=4, epochs=2,
-                        minibatches=2, lr=1e-4, horizon=40, eval_every=4),
+        grpo=GRPOConfig(iterations=8, episodes_per_iter=4, group_size=4, epochs=2,
+                        minibatches=2, lr=1e-4, horizon=40, eval_every=2),
         eval=EvalConfig(episodes=64, block=32),  # blocks: the quick evaluation's program
         log_every=25, eval_every=175, checkpoint_every=175,
     ),
