@@ -82,11 +82,38 @@ def test_bc_learns_beyond_random(trainer, bc_run, val_unseen):
     assert trainer.traces["evaluate_rollout"] == 1
 
 
+def test_evaluation_counts_the_steps_loc_acted(trainer, bc_run, val_unseen):
+    """The per-episode LOC counts of the evaluation (rl/evaluation.py, loc_activity) are the
+    live steps of its own rollout whose policy internals say I_loc fired / LOC acted,
+    counted here in numpy, step by step; the scripted baselines carry none."""
+    _, state, _ = bc_run
+    n = CFG.eval.episodes
+    eps = jax.tree.map(lambda x: x[:n], val_unseen)
+    per, roll = jax.device_get(trainer.evaluate_rollout(state.params, eps,
+                                                        jax.random.PRNGKey(3), state.perception))
+    tr = roll.transitions
+    t_max, b = np.asarray(tr.mask).shape
+    for i in range(b):
+        stag = act = 0
+        for t in range(t_max):
+            if tr.mask[t, i]:  # the env was live: an action the episode took
+                stag += bool(tr.aux["loc_stagnant"][t, i])
+                act += bool(tr.aux["loc_active"][t, i])
+        assert (per["stagnant_steps"][i], per["loc_steps"][i]) == (stag, act), i
+        # LOC acts only when stagnant; stagnation needs Δ steps of the episode first
+        assert act <= stag <= max(0, per["steps"][i] - CFG.model.stagnation_window), i
+    assert trainer.traces["evaluate_rollout"] == 1
+    base = jax.device_get(trainer.evaluate_baselines(eps, jax.random.PRNGKey(3)))
+    assert "loc_steps" not in base["random"]
+    print("stagnant steps per episode:", per["stagnant_steps"], "LOC:", per["loc_steps"])
+
+
 def test_final_evaluation_in_blocks_equals_one_call(trainer, bc_run, val_unseen):
     """``eval.block``: evaluate_all runs each split in blocks of the compiled batch size
     (no new evaluation program) and gets, episode for episode, what one call over the
     whole split gets: the noiseless greedy evaluation draws nothing from its key, so the
-    blocks' keys (fold_in(k, b)) change nothing."""
+    blocks' keys (fold_in(k, b)) change nothing. (It traces a second evaluation shape, so
+    it runs after the tests that count the evaluation's traces.)"""
     from s2d_jax.experiment import evaluate_all
 
     _, state, _ = bc_run
@@ -122,32 +149,6 @@ def params0_like(state):
     """A second parameter set for the BC row: the state's, every leaf scaled by 0.5 (its
     greedy paths differ from the trained policy's)."""
     return jax.tree.map(lambda x: x * 0.5, state.params)
-
-
-def test_evaluation_counts_the_steps_loc_acted(trainer, bc_run, val_unseen):
-    """The per-episode LOC counts of the evaluation (rl/evaluation.py, loc_activity) are the
-    live steps of its own rollout whose policy internals say I_loc fired / LOC acted,
-    counted here in numpy, step by step; the scripted baselines carry none."""
-    _, state, _ = bc_run
-    n = CFG.eval.episodes
-    eps = jax.tree.map(lambda x: x[:n], val_unseen)
-    per, roll = jax.device_get(trainer.evaluate_rollout(state.params, eps,
-                                                        jax.random.PRNGKey(3), state.perception))
-    tr = roll.transitions
-    t_max, b = np.asarray(tr.mask).shape
-    for i in range(b):
-        stag = act = 0
-        for t in range(t_max):
-            if tr.mask[t, i]:  # the env was live: an action the episode took
-                stag += bool(tr.aux["loc_stagnant"][t, i])
-                act += bool(tr.aux["loc_active"][t, i])
-        assert (per["stagnant_steps"][i], per["loc_steps"][i]) == (stag, act), i
-        # LOC acts only when stagnant; stagnation needs Δ steps of the episode first
-        assert act <= stag <= max(0, per["steps"][i] - CFG.model.stagnation_window), i
-    assert trainer.traces["evaluate_rollout"] == 1
-    base = jax.device_get(trainer.evaluate_baselines(eps, jax.random.PRNGKey(3)))
-    assert "loc_steps" not in base["random"]
-    print("stagnant steps per episode:", per["stagnant_steps"], "LOC:", per["loc_steps"])
 
 
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
