@@ -66,7 +66,7 @@ def huge_page_env(environ: dict, libc: tuple[str, str], mode: str) -> dict | Non
 def reexec_with_huge_pages() -> None:
     """Re-execute this process (the same interpreter, options and arguments) with
     :data:`TUNABLE` set, where :func:`huge_page_env` says it changes something; otherwise
-    return. Call it first thing under ``if __name__ == "__main__":``."""
+    return. The entry points call it first thing, through experiments/entry.py."""
     if not sys.platform.startswith("linux"):
         return
     env = huge_page_env(dict(os.environ), platform.libc_ver(), thp_mode())

@@ -131,9 +131,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from experiments.host_memory import reexec_with_huge_pages
-    from s2d_jax.compile_options import use_cpu_level
+    from experiments.entry import prepare_process
 
-    reexec_with_huge_pages()  # XLA:CPU's per-step buffers on huge pages (host_memory.py)
-    use_cpu_level()  # XLA:CPU's LLVM at level 1: shorter compiles (s2d_jax/compile_options.py)
+    prepare_process()  # huge pages, XLA:CPU's LLVM level (experiments/entry.py)
     raise SystemExit(main())

@@ -15,7 +15,7 @@ of 2.2 s.
 
 The level is a debug option of every program the process compiles, so it is set once, in
 ``XLA_FLAGS``, before the backend starts (XLA reads the variable then): the entry points
-under experiments/ and the test suite call :func:`use_cpu_level` first. Only a process that
+under experiments/ call :func:`use_cpu_level` first (experiments/entry.py). Only a process that
 will run on the CPU gets it (``JAX_PLATFORMS=cpu``, or no accelerator plugin installed):
 on a GPU host the kernels keep XLA's defaults. A level the user sets in ``XLA_FLAGS`` wins,
 and ``S2D_CPU_OPT_LEVEL=0`` leaves XLA's default everywhere.

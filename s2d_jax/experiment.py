@@ -289,7 +289,8 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
     knobs = grpo_knobs(config)
     bc_left = _unfinished(ckpts, stages, "bc", config.bc.steps)
     grpo_left = _unfinished(ckpts, stages, "grpo", config.grpo.iterations)
-    if bc_left or grpo_left:
+    quick_eval = bc_left or grpo_left  # the in-training evaluations run
+    if quick_eval:
         pre.submit("quick_eval", trainer.evaluate_rollout,
                    lambda: (params0, val_small, k_eval, det_like))
     if grpo_left:
@@ -305,7 +306,7 @@ def _submit_compiles(pre: Precompiler, trainer, config, stages, ckpts, params0, 
                     jax.random.fold_in(k_eval, splits.SPLITS.index(split)))
 
         block = config.eval.block
-        if not (block == val_small.start_pose.shape[0] and (bc_left or grpo_left)):
+        if not (quick_eval and block == val_small.start_pose.shape[0]):
             # (else the blocks are the quick evaluation's shapes, compiled above)
             take = lambda e: jax.tree.map(lambda x: x[:block], e) if block else e
             pre.submit("eval", trainer.evaluate_rollout,

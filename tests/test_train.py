@@ -125,12 +125,14 @@ def test_final_evaluation_in_blocks_equals_one_call(trainer, bc_run, val_unseen)
     blocked = dataclasses.replace(CFG, eval=dataclasses.replace(CFG.eval, episodes=2 * n,
                                                                 block=n))
     whole = dataclasses.replace(blocked, eval=dataclasses.replace(blocked.eval, block=0))
+    # the BC row's parameters: the state's, every leaf halved (other greedy paths)
+    bc_params = jax.tree.map(lambda x: x * 0.5, state.params)
     with count_compiles() as compiles:
-        res_b, roll_b = evaluate_all(trainer, blocked, state.params, params0_like(state), key,
-                                     False, state.perception)
+        res_b, roll_b = evaluate_all(trainer, blocked, state.params, bc_params, key, False,
+                                     state.perception)
     assert compiles["jit(evaluate_rollout)"] == 0, dict(compiles)
-    res_w, roll_w = evaluate_all(trainer, whole, state.params, params0_like(state), key,
-                                 False, state.perception)
+    res_w, roll_w = evaluate_all(trainer, whole, state.params, bc_params, key, False,
+                                 state.perception)
     for row_b, row_w in ((res_b["val_unseen"], res_w["val_unseen"]),
                          (res_b["baselines"]["bc"]["val_unseen"],
                           res_w["baselines"]["bc"]["val_unseen"])):
@@ -143,12 +145,6 @@ def test_final_evaluation_in_blocks_equals_one_call(trainer, bc_run, val_unseen)
     assert roll_b["val_unseen"][2].num_steps.shape == (n,)
     np.testing.assert_array_equal(roll_b["val_unseen"][2].num_steps,
                                   roll_w["val_unseen"][2].num_steps[:n])
-
-
-def params0_like(state):
-    """A second parameter set for the BC row: the state's, every leaf scaled by 0.5 (its
-    greedy paths differ from the trained policy's)."""
-    return jax.tree.map(lambda x: x * 0.5, state.params)
 
 
 def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
