@@ -658,8 +658,14 @@ _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
     # BC replays each expert episode through the policy's carry from its first frame (the
     # paper's L_BC, the gradient through the history buffer and DTA), over fresh batches of
-    # 8 episodes and a 40-step horizon (it covers 90 % of the expert's train routes: p50 27
-    # actions, p90 41). On machine D (2-core AMD EPYC) a step costs 0.52 s, as one of the
+    # 8 episodes and a 32-step horizon (the expert's train routes: p50 27 actions, p90 41;
+    # a longer route is cut, its first 32 labels kept). What buys SR on a CPU is updates,
+    # not episodes: at about one CPU cost (875 x 8 x 32, 700 x 8 x 40, 583 x 12 x 32,
+    # 445 x 16 x 32) seeds 0-7 on one H200 gave val_unseen SR 20.9 / 18.6 / 19.5 / 19.8 %
+    # (256 episodes a split); 16 episodes at 700 updates gave 23.9 % but cost a 2-core CPU
+    # twice the step (docs/RESULTS.md, "BC's budget at the quick size, 8 seeds"). A step
+    # of 8 x 32 costs 0.75 of one of 8 x 40 on machine D. The notes below were measured at
+    # 700 x 8 x 40. On machine D (2-core AMD EPYC) a step cost 0.52 s, as one of the
     # earlier 16 streamed episodes through stored carries did (0.49 s), and over seeds 0-2
     # val_unseen SR after GRPO went from 14.1-25.0 % (mean 19.3) to 23.4-26.6 % (mean 25.5),
     # BC alone from a mean of 20.3 to 25.5 %. That margin is within float order: the same
@@ -679,8 +685,10 @@ _PRESETS: dict[str, TrainConfig] = {
     # by noise, and lately down: 16 x (4 x 4) gave -6.3 to +6.3 points of val_unseen
     # against BC over seeds 0-2, then -14.1 on seed 0 under XLA:CPU's level-1 float order
     # (its KL to BC 0.07-0.10 by iteration 12); 8 iterations gave -6.2, -3.1 and +1.6 on
-    # seeds 0-2 (docs/RESULTS.md, "quick at LLVM level 1"). The stage stays, halved, so
-    # that the pipeline a newcomer runs is the paper's; its effect is measured at full.
+    # seeds 0-2 (docs/RESULTS.md, "quick at LLVM level 1"); over seeds 0-7 on one H200
+    # (256 episodes a split) +0.6 val_unseen, -0.7 val_seen, -1.0 test: no effect. The
+    # stage stays, halved, so that the pipeline a newcomer runs is the paper's; its effect
+    # is measured at full.
     # Perception is pretrained, as the paper's CLIP and detectors are: the clip and detect
     # stages load s2d_jax/assets/quick_*.msgpack (quick.json says how they were made: the
     # detector 10,000 x 64 views, CLIP 600 x 128, on the 2-core machine D) instead of
@@ -692,7 +700,7 @@ _PRESETS: dict[str, TrainConfig] = {
         clip=ClipConfig(steps=150, batch=64, pretrained="quick"),
         detect=DetectConfig(steps=2400, batch=32, episodes=64,  # episodes = eval.episodes
                             pretrained="quick"),
-        bc=BCConfig(steps=700, batch=8, lr=3e-3, horizon=40, replay="recurrent",
+        bc=BCConfig(steps=875, batch=8, lr=3e-3, horizon=32, replay="recurrent",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=8, episodes_per_iter=4, group_size=4, epochs=2,
                         minibatches=2, lr=1e-4, horizon=40, eval_every=2),
