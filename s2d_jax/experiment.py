@@ -189,16 +189,18 @@ def run(config: TrainConfig, run_dir: str, stages=STAGES, resume: bool = False,
     if not resume and os.path.isdir(ckpt_root) and os.listdir(ckpt_root):
         raise ValueError(f"run directory {run_dir} already holds checkpoints; pass --resume to "
                          "continue it or choose another --run-dir")
-    cfg_json = to_dict(config)
+    cfg_json = json.loads(json.dumps(to_dict(config), default=float))
+    ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:4]}
+    if resume:  # a checkpoint of another configuration stops the run before any work
+        for ckpt in ckpts.values():
+            ckpt.check_config()
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(cfg_json, f, indent=2, default=float)
-    cfg_json = json.loads(json.dumps(cfg_json, default=float))
+        json.dump(cfg_json, f, indent=2)
     t_setup = time.time()
     logger = RunLogger(run_dir, resume)
     k_clip, k_init, k_bc, k_grpo, k_eval, k_det = stage_keys(config.seed)
     trainer = make_train(config) if trainer is None else trainer
     env_cfg = config.env
-    ckpts = {s: stage_checkpointer(run_dir, s, cfg_json) for s in STAGES[:4]}
     overlap = host_threads() > 1 if overlap is None else overlap
     # Four independent programs, each compiled on first use (host work that releases the
     # GIL): the quick evaluations' episodes, the encoder's and the detector's shapes

@@ -12,6 +12,7 @@ from experiments import grpo_openfly
 from s2d_jax.configs import apply_overrides, preset
 from s2d_jax.envs import splits as env_splits
 from s2d_jax.experiment import BASELINES, run
+from s2d_jax.rl.tracing import count_compiles
 
 # The smoke preset as it is, one eval split: the session's trainer (conftest.py), whose
 # compiled steps the trainer tests reuse.
@@ -156,6 +157,17 @@ def test_stop_then_resume_gives_the_same_results(tmp_path, full_run, config, smo
     (run_dir / "metrics.jsonl").write_text("".join(early))
     with pytest.raises(ValueError, match="already holds checkpoints"):
         run(config, str(run_dir), progress=False, trainer=smoke_trainer)
+    # Resumed under another configuration (a traced knob: the same compiled trainer), the
+    # run stops at once with the first differing key, before it compiles or writes
+    # anything: the run's config.json still describes its checkpoints.
+    saved_config = (run_dir / "config.json").read_bytes()
+    other = apply_overrides(config, {"grpo.beta": config.grpo.beta * 2})
+    with count_compiles() as compiles, pytest.raises(
+            ValueError, match=r"ckpt/clip \(step \d+\) was written by another configuration: "
+                              r"key 'grpo.beta'"):
+        run(other, str(run_dir), resume=True, progress=False, trainer=smoke_trainer)
+    assert not compiles, dict(compiles)
+    assert (run_dir / "config.json").read_bytes() == saved_config
     resumed = run(config, str(run_dir), resume=True, progress=False, precompile=False,
                   overlap=False, trainer=smoke_trainer)
     assert resumed == results

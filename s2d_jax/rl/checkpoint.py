@@ -54,11 +54,9 @@ class Checkpointer:
             state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
         self._mngr.wait_until_finished()
 
-    def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
-        """Restore the state saved at ``step`` (default latest) into the structure of ``like``."""
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise ValueError(f"no checkpoint found in {self.directory}")
+    def _meta(self, step: int) -> dict:
+        """The ``meta`` record saved at ``step``; ValueError naming the first entry of the
+        configuration that differs from this checkpointer's."""
         meta = self._mngr.restore(step, args=ocp.args.Composite(
             meta=ocp.args.JsonRestore()))["meta"]
         saved = with_defaults(meta.get("config"), self._defaults)
@@ -66,6 +64,22 @@ class Checkpointer:
             diff = _first_difference(saved, self._config)
             raise ValueError(f"checkpoint {self.directory} (step {step}) was written by another "
                              f"configuration: {diff}")
+        return meta
+
+    def check_config(self) -> None:
+        """Raise restore's ValueError now if the latest checkpoint (if any) was written by
+        another configuration: a resumed run checks every stage before it compiles or
+        trains anything, instead of failing at the stage that restores it."""
+        step = self.latest_step()
+        if step is not None:
+            self._meta(step)
+
+    def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
+        """Restore the state saved at ``step`` (default latest) into the structure of ``like``."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise ValueError(f"no checkpoint found in {self.directory}")
+        meta = self._meta(step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         try:
             restored = self._mngr.restore(step, args=ocp.args.Composite(
