@@ -15,9 +15,9 @@ import textwrap
 import time
 
 # What each preset is sized for; the sizes themselves are read from the presets.
-SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; seeds 0-2 took 9 min 31 s to "
-                       "11 min 22 s on a 2-core EPYC and gave val_unseen SR 12.5-25.0 %, "
-                       "BC alone 15.6-25.0 %; docs/RESULTS.md)",
+SIZED_FOR = {"quick": "a 2-core CPU (10 minutes planned; seeds 0-2 took 9 min 10 s to "
+                       "9 min 46 s on a 2-core EPYC and gave val_unseen SR 18.8-26.6 %, "
+                       "BC alone 21.9-28.1 %; docs/RESULTS.md)",
              "full": "one GPU (shipped perception: seed 0 alone took 4 min 34 s and 4 min "
                      "55 s on an H200, val_unseen SR 51.2 and 48.0 %; seeds 0-2 side by "
                      "side on an H100: 53.5-56.6 %; docs/RESULTS.md)",
