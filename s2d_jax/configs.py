@@ -663,7 +663,7 @@ _PRESETS: dict[str, TrainConfig] = {
     # not episodes: at about one CPU cost (875 x 8 x 32, 700 x 8 x 40, 583 x 12 x 32,
     # 445 x 16 x 32) seeds 0-7 on one H200 gave val_unseen SR 20.9 / 18.6 / 19.5 / 19.8 %
     # (256 episodes a split); 16 episodes at 700 updates gave 23.9 % but cost a 2-core CPU
-    # twice the step (docs/RESULTS.md, "BC's budget at the quick size, 8 seeds"). A step
+    # twice the step (docs/RESULTS.md, "BC's budget at the quick size"). A step
     # of 8 x 32 costs 0.75 of one of 8 x 40 on machine D. The notes below were measured at
     # 700 x 8 x 40. On machine D (2-core AMD EPYC) a step cost 0.52 s, as one of the
     # earlier 16 streamed episodes through stored carries did (0.49 s), and over seeds 0-2
