@@ -749,18 +749,25 @@ _PRESETS: dict[str, TrainConfig] = {
     ),
     # aerialvln-synth on one GPU: 64x64 views, d_h 128, H 16; BC streams 128 expert
     # episodes in chunks of 50 actions (each runs whole, to the expert's STOP) and GRPO rolls
-    # out AERIALVLN_HORIZON steps, both through stored carries (memory plan:
-    # docs/PERFORMANCE.md, "AerialVLN memory"). On an H200 (seed 0, 256 episodes a split)
-    # streaming 1800 x 128 x 50 gave BC val_unseen SR 7.0 % where 600 fresh batches of 64
-    # episodes over T 200 (twice the steps per update at four times the sequential depth,
-    # a third of the updates) gave 2.0 % (docs/RESULTS.md, "AerialVLN, streamed BC").
+    # out AERIALVLN_HORIZON steps through stored carries (memory plan: docs/PERFORMANCE.md,
+    # "AerialVLN memory"). On an H200 (seed 0, 256 episodes a split) streaming
+    # 1800 x 128 x 50 gave BC val_unseen SR 7.0 % where 600 fresh batches of 64 episodes
+    # over T 200 (twice the steps per update at four times the sequential depth, a third of
+    # the updates) gave 2.0 % (docs/RESULTS.md, "AerialVLN, streamed BC"). BC's loss is
+    # truncated BPTT over each 50-action chunk (replay "recurrent": the gradient reaches the
+    # history buffer and DTA through the chunk's carries) with inflection weighting 3.2: on
+    # an H200 (seed 0, the same detector) BC's SR went from 14.5 / 10.2 / 10.5 % (stored
+    # carries, unweighted) to 18.0 / 13.3 / 16.0 % on val_seen / val_unseen / test and
+    # nDTW from 19.4 / 13.1 / 18.5 to 29.8 / 24.7 / 26.1; DAgger mixing (0.3, weighted)
+    # gave 15.2 / 6.6 / 12.1 % (docs/RESULTS.md, "AerialVLN: BC's loss").
     "aerialvln": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=64, height=64),
                                 task=AERIALVLN_TASK),
         model=ModelConfig(d_h=128, history=16, max_nodes=128),
         clip=ClipConfig(steps=1000, batch=256),
         detect=DetectConfig(steps=1500, batch=128, episodes=256),
-        bc=BCConfig(steps=1800, batch=128, lr=2e-3, chunk=50, replay="stored"),
+        bc=BCConfig(steps=1800, batch=128, lr=2e-3, chunk=50, replay="recurrent",
+                    inflection_weight=3.2),
         grpo=GRPOConfig(iterations=40, episodes_per_iter=16, group_size=8, epochs=2,
                         minibatches=2, lr=1e-4, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=10),
@@ -781,7 +788,8 @@ _PRESETS: dict[str, TrainConfig] = {
         model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
         clip=ClipConfig(steps=10, batch=16),
         detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
-        bc=BCConfig(steps=2, batch=2, lr=3e-3, chunk=50, replay="stored", schedule_steps=200),
+        bc=BCConfig(steps=2, batch=2, lr=3e-3, chunk=50, replay="recurrent",
+                    inflection_weight=3.2, schedule_steps=200),
         grpo=GRPOConfig(iterations=2, episodes_per_iter=1, group_size=2, epochs=1,
                         minibatches=1, horizon=AERIALVLN_HORIZON, replay="stored",
                         eval_every=2),
