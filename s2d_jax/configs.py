@@ -653,6 +653,15 @@ AERIALVLN_TASK = dataclasses.replace(AERIALVLN_ENV.task, duplicate_landmarks=4,
 # Horizon of BC and GRPO on aerialvln: covers the 95th percentile of the expert's actions
 # over train episodes (measured with rl.route_report.expert_steps; README, "AerialVLN").
 AERIALVLN_HORIZON = 200
+# LOC's stagnation window Δ on aerialvln (steps with no newly explored node before I_loc
+# fires, Eq. loc_score). Its 15° turns make a right-angle corner 6 steps in place, so the
+# default Δ = 6 fired at the expert's own corners: flown by the expert (val_unseen, 64
+# episodes) I_loc fired 9.75 times an episode, in every episode, 92 % of the 6 steps before
+# each firing being turns. Δ = 12 is two corners of turning, as 6 is at openfly's 30°
+# turns: the expert then trips it 0.11 times an episode (in 9 % of episodes), as openfly's
+# expert does at 6 (0.11, 11 %). Measured 8: 2.0, 10: 0.61 (docs/RESULTS.md, "LOC's
+# window on AerialVLN"; tests/test_loc.py).
+AERIALVLN_STAGNATION = 12
 
 _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
@@ -763,7 +772,8 @@ _PRESETS: dict[str, TrainConfig] = {
     "aerialvln": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=64, height=64),
                                 task=AERIALVLN_TASK),
-        model=ModelConfig(d_h=128, history=16, max_nodes=128),
+        model=ModelConfig(d_h=128, history=16, max_nodes=128,
+                          stagnation_window=AERIALVLN_STAGNATION),
         clip=ClipConfig(steps=1000, batch=256),
         detect=DetectConfig(steps=1500, batch=128, episodes=256),
         bc=BCConfig(steps=1800, batch=128, lr=2e-3, chunk=50, replay="recurrent",
@@ -785,7 +795,8 @@ _PRESETS: dict[str, TrainConfig] = {
     "aerialvln_smoke": TrainConfig(
         env=dataclasses.replace(AERIALVLN_ENV, camera=CameraConfig(width=16, height=16),
                                 task=AERIALVLN_TASK, max_steps=250),
-        model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1),
+        model=ModelConfig(d_h=32, history=4, max_nodes=32, decoder_layers=1,
+                          stagnation_window=AERIALVLN_STAGNATION),
         clip=ClipConfig(steps=10, batch=16),
         detect=DetectConfig(width=8, d_ground=16, steps=10, batch=8, episodes=8),
         bc=BCConfig(steps=2, batch=2, lr=3e-3, chunk=50, replay="recurrent",

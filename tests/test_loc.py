@@ -118,3 +118,29 @@ def test_loc_cue_only_when_stagnant_with_frontier(graph_and_module):
     e_loc, active, _ = _jit(off.apply)(params, g, e_bar, jnp.zeros(4), True)
     assert not bool(active)
     np.testing.assert_array_equal(e_loc, np.zeros(4))
+
+
+@pytest.mark.parametrize("name", ["quick", "aerialvln"])
+def test_the_experts_own_flight_rarely_trips_stagnation(name):
+    """I_loc (no newly explored node in Δ steps) must mean the agent is stuck, not that it
+    is turning: with the preset's Δ the route expert, flying every episode to its goal,
+    trips it less than once in two episodes. At aerialvln's 15° turns a right-angle corner
+    takes 6 steps in place, and with Δ = 6 the expert tripped it 9.75 times an episode
+    (configs.AERIALVLN_STAGNATION). The policy runs beside the expert (β = 0: the expert
+    flies), so the counts are LOC's own, on the preset's graph (V_max, δ, Δ); views and
+    d_h are shrunk, which the graph does not read."""
+    from s2d_jax.configs import apply_overrides, preset
+    from s2d_jax.envs import splits
+    from s2d_jax.rl import rollout
+    from s2d_jax.rl.train import make_train
+
+    cfg = apply_overrides(preset(name), {"env.camera.width": 16, "env.camera.height": 16,
+                                         "model.d_h": 32, "perception": "oracle"})
+    tr = make_train(cfg)
+    agent = rollout.policy_agent(tr.policy, tr.init_params(jax.random.PRNGKey(0)), "greedy",
+                                 expert_preset=cfg.env.preset, beta=0.0)
+    eps = splits.make_split("val_unseen", 16, cfg.env)
+    per = jax.device_get(jax.jit(lambda e, k: tr.evaluate_agent(agent, e, k))(
+        eps, jax.random.PRNGKey(1)))
+    assert np.all(per["success"] > 0.5)  # the expert's flights: every one reaches its goal
+    assert float(np.mean(per["stagnant_steps"])) < 0.5, per["stagnant_steps"]
