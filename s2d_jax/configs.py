@@ -45,6 +45,7 @@ GRPO_REPLAYS = ("recurrent", "stored")  # see GRPOConfig.replay and rl/bc.stored
 SEMANTIC_REWARDS = ("delta", "absolute")  # see TrainConfig.semantic_reward
 PATH_REWARDS = ("step", "episode")  # see TrainConfig.path_reward
 HISTORY_AGGS = ("mean", "none")  # see ModelConfig.history_agg
+HISTORY_RETENTIONS = ("recent", "relevance")  # see ModelConfig.history_retention
 PERCEPTION_MODES = ("learned", "oracle")  # see TrainConfig.perception
 GRAVITY = 9.81  # m/s²
 
@@ -320,6 +321,16 @@ class ModelConfig:
     # uniform mean of the valid history; "none", no history term (h̃ = LN(h_t)). Key frames of
     # the sparse grounding branch are still ranked by α in both.
     history_agg: str = "mean"
+    # Which H frames the history buffer B_t retains. The paper's DTA weights the full history
+    # (§3.3); a fixed buffer of H slots approximates it. "recent": the last H frames (a ring),
+    # enough where routes are a few dozen steps (openfly-synth: 28 expert actions). "relevance":
+    # once full, a new frame replaces the frame of lowest relevance logit (W_q ē)ᵀ W_h h_τ if
+    # it scores at least as high. ē is the instruction's, so the logits are fixed for an
+    # episode and the buffer holds the top-H frames of the whole history: the key frames of
+    # the sparse grounding branch are exactly the full history's, and α drops only the
+    # lowest-weighted tail. Frames the buffer drops are gone from α and the prompt (the
+    # topology graph still remembers where the agent flew).
+    history_retention: str = "recent"
     sparse_grounding: bool = True
     loc: bool = True
     compute_dtype: str = "float32"  # "float32" | "bfloat16"
@@ -331,6 +342,7 @@ class ModelConfig:
     def __post_init__(self):
         _one_of(self.compute_dtype, COMPUTE_DTYPES, "ModelConfig.compute_dtype")
         _one_of(self.history_agg, HISTORY_AGGS, "ModelConfig.history_agg")
+        _one_of(self.history_retention, HISTORY_RETENTIONS, "ModelConfig.history_retention")
         _require(not self.dta or self.history_agg == "mean", "ModelConfig.history_agg",
                  "'mean' (its default) while dta=True: it names what replaces DTA",
                  self.history_agg)

@@ -85,6 +85,52 @@ def test_push_history_ring():
     assert buf.valid.all() and buf.step.tolist() == [4, 5, 6, 3]
 
 
+def _push_scored(buf, t, h, query):
+    z = jnp.zeros
+    return D.push_history(buf, t, jnp.asarray(h, jnp.float32), z(4), z(2, int), z(2, int),
+                          z((2, 5)), z(2, bool), z(2, bool), query=query)
+
+
+def test_push_history_relevance_retention_hand_numbers():
+    # H = 3, query (1, 0): a frame's logit is its h's first entry.
+    q = jnp.array([1.0, 0.0])
+    buf = D.init_history(3, 2, 2)
+    for t, h in enumerate(([2.0, 0], [5.0, 0], [1.0, 0])):  # logits 2, 5, 1 fill slots 0-2
+        buf = _push_scored(buf, t, h, q)
+    assert buf.step.tolist() == [0, 1, 2] and buf.valid.all()
+    buf = _push_scored(buf, 3, [3.0, 0], q)  # 3 > min 1 (slot 2): replaces it
+    assert buf.step.tolist() == [0, 1, 3]
+    buf = _push_scored(buf, 4, [0.5, 0], q)  # 0.5 < min 2: not kept
+    assert buf.step.tolist() == [0, 1, 3]
+    buf = _push_scored(buf, 5, [2.0, 9.0], q)  # 2 = min 2 (slot 0): a tie goes to the new
+    assert buf.step.tolist() == [5, 1, 3]
+    np.testing.assert_array_equal(buf.h[0], [2.0, 9.0])
+
+
+def test_relevance_retention_keeps_the_full_historys_top_h():
+    """Over 40 frames, the buffer of 5 holds exactly the 5 highest-logit frames of the
+    episode (numpy's argsort over all 40 logits), so the key frames are the full history's."""
+    r = np.random.RandomState(3)
+    hs, qv = r.randn(40, 6).astype(np.float32), r.randn(6).astype(np.float32)
+    buf, q = D.init_history(5, 6, 2), jnp.asarray(qv)
+    for t in range(40):
+        buf = _push_scored(buf, t, hs[t], q)
+        kept = sorted(np.argsort(-(hs[:t + 1] @ qv))[:5].tolist())
+        assert sorted(np.asarray(buf.step)[np.asarray(buf.valid)].tolist()) == kept, t
+    # the ring keeps the last 5 instead
+    ring = D.init_history(5, 6, 2)
+    for t in range(40):
+        ring = _push_scored(ring, t, hs[t], None)
+    assert sorted(np.asarray(ring.step).tolist()) == [35, 36, 37, 38, 39]
+
+
+def test_history_retention_is_validated():
+    from s2d_jax.configs import ModelConfig
+
+    with pytest.raises(ValueError, match="ModelConfig.history_retention"):
+        ModelConfig(history_retention="oldest")
+
+
 def test_build_prompt_and_text():
     buf = _buffer_with_one_frame()
     # now t = 5 at (10, 0, 10), yaw 0: age 3; frame 2 is 15 m behind -> dx in [−20, −10)
@@ -146,7 +192,7 @@ def _ln(params, x):
 
 def test_empty_buffer(setup):
     params, h_t, e_bar, empty, _ = setup
-    h_tilde, m_t, alpha, _, valid, _ = _jit(_module().apply)(params, h_t, e_bar, empty,
+    h_tilde, m_t, alpha, _, valid, _, _ = _jit(_module().apply)(params, h_t, e_bar, empty,
                                                                  jnp.zeros(4), 0)
     np.testing.assert_allclose(h_tilde, _ln(params, h_t), atol=1e-5)  # zero history sum
     np.testing.assert_array_equal(m_t, np.zeros(DH))
@@ -158,19 +204,22 @@ def test_weighted_history_and_ablations(setup):
     outs = {}
     for name, kw in (("full", {}), ("mean", {"dta": False}), ("nosg", {"sparse_grounding": False})):
         outs[name] = _jit(_module(**kw).apply)(params, h_t, e_bar, buf, jnp.zeros(4), 3)
-    h_tilde, m_t, alpha, idx, valid, prompt = outs["full"]
+    h_tilde, m_t, alpha, idx, valid, prompt, query = outs["full"]
     p = params["params"]
     # α = softmax((W_hᵀ W_q ē)·h_τ / √d) over the three valid frames
     q = e_bar @ p["w_q_hist"]["kernel"]
     ref_alpha = jax.nn.softmax((buf.h[:3] @ p["w_h"]) @ q / math.sqrt(DH))
     np.testing.assert_allclose(alpha[:3], ref_alpha, atol=1e-5)
     assert float(alpha[3]) == 0.0
+    # the returned query gives the same logits (what relevance retention ranks frames by)
+    np.testing.assert_allclose(buf.h[:3] @ query, (buf.h[:3] @ p["w_h"]) @ q / math.sqrt(DH),
+                               atol=1e-5)
     v = p["w_v"]["kernel"]
     np.testing.assert_allclose(h_tilde, _ln(params, h_t + (alpha @ buf.h) @ v), atol=1e-5)
     assert valid.all() and float(jnp.abs(m_t).max()) > 0
     assert idx.tolist() == np.argsort(-np.asarray(alpha[:3]))[:2].tolist()
     # dta=False: uniform mean (1/3 each) instead of α; key frames, prompt, m_t unchanged
-    h_mean, m_mean, alpha_m, idx_m, _, prompt_m = outs["mean"]
+    h_mean, m_mean, alpha_m, idx_m, _, prompt_m, _ = outs["mean"]
     np.testing.assert_allclose(h_mean, _ln(params, h_t + buf.h[:3].mean(0) @ v), atol=1e-5)
     np.testing.assert_array_equal(alpha_m, alpha)
     np.testing.assert_array_equal(idx_m, idx)
@@ -185,7 +234,7 @@ def test_weighted_history_and_ablations(setup):
 def test_one_frame_is_selected(setup):
     params, h_t, e_bar, empty, buf = setup
     one = jax.tree_util.tree_map(lambda e, b: e.at[0].set(b[0]), empty, buf)
-    _, m_t, alpha, idx, valid, prompt = _jit(_module().apply)(params, h_t, e_bar, one,
+    _, m_t, alpha, idx, valid, prompt, _ = _jit(_module().apply)(params, h_t, e_bar, one,
                                                                  jnp.zeros(4), 1)
     assert float(alpha[0]) == pytest.approx(1.0) and valid.tolist() == [True, False]
     assert int(idx[0]) == 0 and float(jnp.abs(m_t).max()) > 0

@@ -3,6 +3,14 @@
 * α_{t,τ} = softmax_τ((W_q^hist ē)ᵀ W_h h_τ / √d_h) over the valid history B_t;
 * h̃_t = LN(h_t + Σ_τ α_{t,τ} W_v h_τ) (ablation ``dta=False``: ``history_agg="mean"``, the
   uniform mean instead of α, or ``"none"``, no history term);
+* B_t, the retained history: the paper weights the full history buffer; this buffer holds H
+  frames, either the last H (``retention="recent"``, a ring) or, once full, the H frames of
+  the whole episode with the highest relevance logit (``retention="relevance"``: a new frame
+  replaces the lowest-scoring one if it scores at least as high). The query W_q ē depends
+  on the instruction only, so a frame's logit is fixed for the episode, and "relevance"
+  keeps exactly the top-H frames of the full history: its key frames I_t are those of the
+  full buffer, and its α is the full softmax without the H-th-and-lower-ranked tail (a
+  simplification documented in ModelConfig.history_retention);
 * I_t = TopK(α, min(K_r, |B_t|)), near-ties going to the newer frame; the cached grounding
   tuples Z_τ of those frames are serialised by ``build_prompt`` (its own structured
   vocabulary below) and m_t = LMEnc(p^rag): a small transformer over the prompt tokens,
@@ -105,9 +113,28 @@ def init_history(history: int, d: int, m: int, dtype=jnp.float32) -> HistoryBuff
                          g_valid=z(history, m, t=bool))
 
 
-def push_history(buf: HistoryBuffer, t, h, pose, cat, col, phi, phi_valid, g_valid):
-    """Write frame t into slot t mod H (replacing the oldest when full)."""
-    sel = jnp.arange(buf.valid.shape[0]) == (t % buf.valid.shape[0])
+def push_history(buf: HistoryBuffer, t, h, pose, cat, col, phi, phi_valid, g_valid,
+                 query=None):
+    """Write frame t into the buffer.
+
+    ``query`` None (retention "recent"): slot t mod H, replacing the oldest when full.
+    ``query`` [d] (retention "relevance", the pulled-back, √d-scaled query DTAModule returns):
+    while a slot is free, the first free one; when full, the slot whose frame has the lowest
+    logit query·h_τ, and only if the new frame's query·h is at least as high (else the frame
+    is not kept). Frames are pushed at every step from t = 0, so the buffer is full exactly
+    from t = H on."""
+    slots = jnp.arange(buf.valid.shape[0])
+    if query is None:
+        sel = slots == (t % buf.valid.shape[0])
+    else:
+        chex.assert_shape(query, (buf.h.shape[1],))
+        q = query.astype(jnp.float32)
+        old = jnp.where(buf.valid, buf.h.astype(jnp.float32) @ q, jnp.inf)
+        worst = jnp.argmin(old)  # the lowest-scoring frame (free slots count +inf; read when full)
+        free = jnp.argmin(buf.valid)  # the first free slot (False < True)
+        full = jnp.all(buf.valid)
+        keep_new = jnp.asarray(h, jnp.float32) @ q >= old[worst]
+        sel = jnp.where(full, (slots == worst) & keep_new, slots == free)
 
     def put(old, new):
         new = jnp.asarray(new).astype(old.dtype)
@@ -209,7 +236,8 @@ def prompt_to_text(prompt_tokens) -> str:
 
 
 class DTAModule(nn.Module):
-    """h_t [d], ē [d], history -> (h̃ [d], m_t [d], α [H], key idx [K_r], key valid, prompt)."""
+    """h_t [d], ē [d], history -> (h̃ [d], m_t [d], α [H], key idx [K_r], key valid, prompt,
+    query [d]): query·h_τ is frame τ's relevance logit (α = softmax over the valid slots)."""
 
     d_h: int
     key_frames: int
@@ -242,10 +270,12 @@ class DTAModule(nn.Module):
         h_tilde = nn.LayerNorm(dtype=dt, name="ln")(h_t.astype(dt) + hist)
         idx, valid = select_key_frames(alpha, buf.valid, self.key_frames, buf.step)
         prompt = build_prompt(buf, idx, valid, pose, t, self.d_sens, self.prompt_len)
+        # the logit's query, for push_history's relevance retention (float32: a slot's rank)
+        query = (w_h.astype(dt) @ q).astype(jnp.float32) / math.sqrt(self.d_h)
         if self.sparse_grounding or self.is_initializing():
             lmenc = TextEncoder(VOCAB_SIZE, self.lm_dim, self.num_heads, self.lm_layers,
                                 out_dim=self.d_h, dtype=dt, name="lmenc")
             m_t = lmenc(prompt, prompt != PAD)[1] * jnp.any(valid).astype(dt)
         if not self.sparse_grounding:
             m_t = jnp.zeros((self.d_h,), dt)
-        return h_tilde, m_t, alpha, idx, valid, prompt
+        return h_tilde, m_t, alpha, idx, valid, prompt, query

@@ -99,7 +99,7 @@ class S2DNet(nn.Module):
             graph = topo.write_embeddings(graph, node_e, node_e[None] + self.frontier_bias,
                                           f_idx, f_new)
         with jax.named_scope("dta"):
-            h_tilde, m_t, alpha, key_idx, key_valid, prompt = self.dta(
+            h_tilde, m_t, alpha, key_idx, key_valid, prompt, query = self.dta(
                 h_t, e_bar, carry.hist, obs.pose_est, carry.t)
         with jax.named_scope("loc"):
             ring, stagnant = loc_lib.stagnation_update(carry.loc_ring, carry.t,
@@ -110,7 +110,8 @@ class S2DNet(nn.Module):
         g = obs.grounding
         with jax.named_scope("history_push"):
             hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
-                                        g.color, phi[k:], phi_ok[k:], g.valid.astype(bool))
+                                        g.color, phi[k:], phi_ok[k:], g.valid.astype(bool),
+                                        query if c.history_retention == "relevance" else None)
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
         aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid, "eta": eta,
                "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,
