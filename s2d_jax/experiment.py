@@ -629,19 +629,15 @@ def make_plots(config: TrainConfig, logger: RunLogger, run_dir: str, split, eps,
     frames = np.asarray(tr.obs.rgb[:n0, 0])
     step = n0 - 1
     aux = {k: np.asarray(v[step, 0]) for k, v in tr.aux.items()}
-    key_frames = _key_frame_steps(aux, step, config.model.history)
+    key_frames = _key_frame_steps(aux)
     viz.plot_frame_strip(frames, key_frames, prompt_to_text(aux["prompt"]),
                          panels[0]["instruction"], os.path.join(out, "frames_dta.png"), step)
 
 
-def _key_frame_steps(aux: dict, t: int, history: int) -> list[int]:
-    """Absolute frame indices τ of the DTA key frames chosen at step ``t``.
-
-    The history buffer is a ring (slot τ mod H) of frames τ < t, so slot s holds
-    τ = t − 1 − ((t − 1 − s) mod H).
-    """
-    return [t - 1 - ((t - 1 - int(s)) % history)
-            for s, v in zip(aux["key_idx"], aux["key_valid"]) if v]
+def _key_frame_steps(aux: dict) -> list[int]:
+    """Absolute frame indices τ of the DTA key frames chosen at one step (the policy's
+    ``aux["key_step"]``: which frame a slot holds depends on ``model.history_retention``)."""
+    return [int(s) for s, v in zip(aux["key_step"], aux["key_valid"]) if v]
 
 
 __all__ = ["run", "evaluate_all", "results_markdown", "make_plots", "STAGES", "BASELINES"]

@@ -113,7 +113,9 @@ class S2DNet(nn.Module):
                                         g.color, phi[k:], phi_ok[k:], g.valid.astype(bool),
                                         query if c.history_retention == "relevance" else None)
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
-        aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid, "eta": eta,
+        # key_step: the key frames' times τ (the slots' frames depend on the retention rule)
+        aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid,
+               "key_step": carry.hist.step[key_idx], "eta": eta,
                "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,
                "prompt": prompt, "num_nodes": graph.count, "phi": phi, "phi_ok": phi_ok}
         return carry, logits, aux
