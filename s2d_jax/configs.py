@@ -329,7 +329,11 @@ class ModelConfig:
     # episode and the buffer holds the top-H frames of the whole history: the key frames of
     # the sparse grounding branch are exactly the full history's, and α drops only the
     # lowest-weighted tail. Frames the buffer drops are gone from α and the prompt (the
-    # topology graph still remembers where the agent flew).
+    # topology graph still remembers where the agent flew). On `quick` (8 seeds of BC, one
+    # H200) "relevance" gave val_unseen SR 21.1 % against 24.2 %, test 23.8 against 23.8,
+    # with longer episodes, 3-4x the LOC firings and collisions: it keeps old landmark
+    # frames and loses the last few (docs/RESULTS.md, "DTA's history"). Not yet measured
+    # on aerialvln, the long routes it is meant for.
     history_retention: str = "recent"
     sparse_grounding: bool = True
     loc: bool = True
