@@ -335,6 +335,11 @@ class ModelConfig:
     # frames and loses the last few (docs/RESULTS.md, "DTA's history"). Not yet measured
     # on aerialvln, the long routes it is meant for.
     history_retention: str = "recent"
+    # With history_retention="relevance": the newest R frames are always kept (a ring of R
+    # slots' worth), the other H - R slots hold the older frames of highest relevance logit,
+    # so the policy keeps its last moves beside the episode's landmark frames. 0: all H by
+    # relevance. Not yet measured on a card.
+    history_recent: int = 0
     sparse_grounding: bool = True
     loc: bool = True
     compute_dtype: str = "float32"  # "float32" | "bfloat16"
@@ -347,6 +352,10 @@ class ModelConfig:
         _one_of(self.compute_dtype, COMPUTE_DTYPES, "ModelConfig.compute_dtype")
         _one_of(self.history_agg, HISTORY_AGGS, "ModelConfig.history_agg")
         _one_of(self.history_retention, HISTORY_RETENTIONS, "ModelConfig.history_retention")
+        _in_range(self, "history_recent", 0, self.history - 1)
+        _require(self.history_recent == 0 or self.history_retention == "relevance",
+                 "ModelConfig.history_recent", "0 unless history_retention='relevance' (the "
+                 "'recent' ring keeps the last H frames anyway)", self.history_recent)
         _require(not self.dta or self.history_agg == "mean", "ModelConfig.history_agg",
                  "'mean' (its default) while dta=True: it names what replaces DTA",
                  self.history_agg)

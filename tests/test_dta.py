@@ -85,10 +85,10 @@ def test_push_history_ring():
     assert buf.valid.all() and buf.step.tolist() == [4, 5, 6, 3]
 
 
-def _push_scored(buf, t, h, query):
+def _push_scored(buf, t, h, query, recent=0):
     z = jnp.zeros
     return D.push_history(buf, t, jnp.asarray(h, jnp.float32), z(4), z(2, int), z(2, int),
-                          z((2, 5)), z(2, bool), z(2, bool), query=query)
+                          z((2, 5)), z(2, bool), z(2, bool), query=query, recent=recent)
 
 
 def test_push_history_relevance_retention_hand_numbers():
@@ -107,15 +107,43 @@ def test_push_history_relevance_retention_hand_numbers():
     np.testing.assert_array_equal(buf.h[0], [2.0, 9.0])
 
 
-def test_relevance_retention_keeps_the_full_historys_top_h():
-    """Over 40 frames, the buffer of 5 holds exactly the 5 highest-logit frames of the
-    episode (numpy's argsort over all 40 logits), so the key frames are the full history's."""
+def test_relevance_retention_beside_the_newest_frames_hand_numbers():
+    # H = 3, R = 1, query (1, 0): frames 0-2 (logits 2, 5, 1) fill the buffer; every new
+    # frame enters, evicting the lowest-logit frame older than itself.
+    q = jnp.array([1.0, 0.0])
+    buf = D.init_history(3, 2, 2)
+    for t, h in enumerate(([2.0, 0], [5.0, 0], [1.0, 0])):
+        buf = _push_scored(buf, t, h, q, recent=1)
+    buf = _push_scored(buf, 3, [0.5, 0], q, recent=1)  # evicts frame 2 (logit 1)
+    assert buf.step.tolist() == [0, 1, 3]
+    buf = _push_scored(buf, 4, [9.0, 0], q, recent=1)  # evicts frame 3 (0.5), now old
+    assert buf.step.tolist() == [0, 1, 4]
+    # R = 2 at t = 5: frame 4 is one of the newest two, so only frames 0 and 1 (logits 2,
+    # 5) may go: frame 0 does, and frame 5 (logit -3) enters all the same
+    buf = _push_scored(buf, 5, [-3.0, 0], q, recent=2)
+    assert buf.step.tolist() == [5, 1, 4]
+    # t = 6: frame 5 is protected now (logit -3, the lowest); of frames 1 and 4 (logits 5,
+    # 9) frame 1 goes
+    buf = _push_scored(buf, 6, [0.0, 0], q, recent=2)
+    assert buf.step.tolist() == [5, 6, 4]
+
+
+@pytest.mark.parametrize("recent", [0, 2])
+def test_relevance_retention_keeps_the_full_historys_top_h(recent):
+    """Over 40 frames, the buffer of 5 holds the newest R frames and the 5 − R highest-logit
+    older frames of the episode (numpy's argsort over their logits); with R = 0 its top 5,
+    so the key frames are the full history's."""
     r = np.random.RandomState(3)
     hs, qv = r.randn(40, 6).astype(np.float32), r.randn(6).astype(np.float32)
     buf, q = D.init_history(5, 6, 2), jnp.asarray(qv)
     for t in range(40):
-        buf = _push_scored(buf, t, hs[t], q)
-        kept = sorted(np.argsort(-(hs[:t + 1] @ qv))[:5].tolist())
+        buf = _push_scored(buf, t, hs[t], q, recent)
+        if t < 5:
+            kept = list(range(t + 1))
+        else:
+            newest = list(range(t - recent + 1, t + 1))
+            older = t - recent + 1  # frames 0 .. older - 1 compete for 5 − R slots
+            kept = sorted(np.argsort(-(hs[:older] @ qv))[:5 - recent].tolist() + newest)
         assert sorted(np.asarray(buf.step)[np.asarray(buf.valid)].tolist()) == kept, t
     # the ring keeps the last 5 instead
     ring = D.init_history(5, 6, 2)
@@ -129,6 +157,11 @@ def test_history_retention_is_validated():
 
     with pytest.raises(ValueError, match="ModelConfig.history_retention"):
         ModelConfig(history_retention="oldest")
+    with pytest.raises(ValueError, match="ModelConfig.history_recent"):
+        ModelConfig(history_recent=2)  # the ring keeps its last H anyway
+    with pytest.raises(ValueError, match="ModelConfig.history_recent"):
+        ModelConfig(history=4, history_retention="relevance", history_recent=4)
+    assert ModelConfig(history_retention="relevance", history_recent=3).history_recent == 3
 
 
 def test_build_prompt_and_text():

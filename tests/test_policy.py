@@ -134,6 +134,26 @@ def test_ablation_loc_changes_only_the_loc_cue(base):
     chex.assert_trees_all_close(carry, _at(carries, 5, 20), atol=1e-5)
 
 
+def test_relevance_retention_in_the_policy(base):
+    # history_retention="relevance" beside the newest frame (R = 1), same parameters: the
+    # buffer (H = 3) fills in order, so steps t <= 3 see the ring's history and give its
+    # logits; from the push at t = 3 on it keeps other frames than the ring's last three,
+    # and the frame just pushed is always among them.
+    policy, params, obs, (_, carries_ring, logits_ring, _), _ = base
+    rel = P.make_policy(dataclasses.replace(MC, history_retention="relevance",
+                                            history_recent=1), SPEC)
+    _, carries, logits, aux = _jit(functools.partial(_rollout, rel))(params, obs)
+    np.testing.assert_allclose(logits[:4], logits_ring[:4], atol=1e-5)
+    steps, ring = np.asarray(carries.hist.step), np.asarray(carries_ring.hist.step)
+    assert all(t in steps[t] for t in range(T))  # the newest frame is kept
+    assert (np.sort(steps, 1) != np.sort(ring, 1)).any(1)[3:].mean() > 0.5
+    assert float(jnp.abs(logits[4:] - logits_ring[4:]).max()) > 1e-4
+    # the recorded key frames' times are frames the buffer held at that step
+    held = np.concatenate([np.full((1, MC.history), -1), steps[:-1]])  # before each step
+    ks, kv = np.asarray(aux["key_step"]), np.asarray(aux["key_valid"])
+    assert all(set(ks[t][kv[t]]) <= set(held[t]) for t in range(T))
+
+
 def test_gradients_finite(base):
     policy, params, obs, (_, carries, _, _), _ = base
     carry = jax.tree_util.tree_map(lambda x: x[19], carries)  # full buffer, LOC active

@@ -6,7 +6,8 @@
 * B_t, the retained history: the paper weights the full history buffer; this buffer holds H
   frames, either the last H (``retention="recent"``, a ring) or, once full, the H frames of
   the whole episode with the highest relevance logit (``retention="relevance"``: a new frame
-  replaces the lowest-scoring one if it scores at least as high). The query W_q ē depends
+  replaces the lowest-scoring one if it scores at least as high), optionally beside the
+  newest R frames (``recent=R``: the last R, and the H − R older frames of highest logit). The query W_q ē depends
   on the instruction only, so a frame's logit is fixed for the episode, and "relevance"
   keeps exactly the top-H frames of the full history: its key frames I_t are those of the
   full buffer, and its α is the full softmax without the H-th-and-lower-ranked tail (a
@@ -114,26 +115,29 @@ def init_history(history: int, d: int, m: int, dtype=jnp.float32) -> HistoryBuff
 
 
 def push_history(buf: HistoryBuffer, t, h, pose, cat, col, phi, phi_valid, g_valid,
-                 query=None):
+                 query=None, recent: int = 0):
     """Write frame t into the buffer.
 
     ``query`` None (retention "recent"): slot t mod H, replacing the oldest when full.
     ``query`` [d] (retention "relevance", the pulled-back, √d-scaled query DTAModule returns):
-    while a slot is free, the first free one; when full, the slot whose frame has the lowest
-    logit query·h_τ, and only if the new frame's query·h is at least as high (else the frame
-    is not kept). Frames are pushed at every step from t = 0, so the buffer is full exactly
-    from t = H on."""
+    while a slot is free, the first free one. When full, the slot of the frame with the
+    lowest logit query·h_τ among those older than the newest ``recent`` frames (t − R + 1
+    … t − 1 stay), so the buffer holds the last R frames and the H − R older frames of
+    highest logit. With R = 0 the new frame competes too: it is kept only if its logit is
+    at least the lowest (ties go to the new frame); with R ≥ 1 it always enters. Frames are
+    pushed at every step from t = 0, so the buffer is full exactly from t = H on."""
     slots = jnp.arange(buf.valid.shape[0])
     if query is None:
         sel = slots == (t % buf.valid.shape[0])
     else:
         chex.assert_shape(query, (buf.h.shape[1],))
         q = query.astype(jnp.float32)
-        old = jnp.where(buf.valid, buf.h.astype(jnp.float32) @ q, jnp.inf)
-        worst = jnp.argmin(old)  # the lowest-scoring frame (free slots count +inf; read when full)
+        evictable = buf.valid & (buf.step <= t - recent)  # R = 0: every valid frame
+        old = jnp.where(evictable, buf.h.astype(jnp.float32) @ q, jnp.inf)
+        worst = jnp.argmin(old)  # the lowest-scoring evictable frame (read when full)
         free = jnp.argmin(buf.valid)  # the first free slot (False < True)
         full = jnp.all(buf.valid)
-        keep_new = jnp.asarray(h, jnp.float32) @ q >= old[worst]
+        keep_new = (recent > 0) | (jnp.asarray(h, jnp.float32) @ q >= old[worst])
         sel = jnp.where(full, (slots == worst) & keep_new, slots == free)
 
     def put(old, new):

@@ -111,7 +111,8 @@ class S2DNet(nn.Module):
         with jax.named_scope("history_push"):
             hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
                                         g.color, phi[k:], phi_ok[k:], g.valid.astype(bool),
-                                        query if c.history_retention == "relevance" else None)
+                                        query if c.history_retention == "relevance" else None,
+                                        c.history_recent)
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
         # key_step: the key frames' times τ (the slots' frames depend on the retention rule)
         aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid,
