@@ -338,7 +338,8 @@ class ModelConfig:
     # With history_retention="relevance": the newest R frames are always kept (a ring of R
     # slots' worth), the other H - R slots hold the older frames of highest relevance logit,
     # so the policy keeps its last moves beside the episode's landmark frames. 0: all H by
-    # relevance. Not yet measured on a card.
+    # relevance. On `quick` (R 4 of H 8, seeds 0 and 2, a 2-core CPU) val_unseen SR 21.1 %
+    # against the ring's 25.0 on the same seeds; not yet measured on a card or on aerialvln.
     history_recent: int = 0
     sparse_grounding: bool = True
     loc: bool = True
