@@ -139,7 +139,7 @@ def test_relevance_retention_in_the_policy(base):
     # buffer (H = 3) fills in order, so steps t <= 3 see the ring's history and give its
     # logits; from the push at t = 3 on it keeps other frames than the ring's last three,
     # and the frame just pushed is always among them.
-    policy, params, obs, (_, carries_ring, logits_ring, _), _ = base
+    policy, params, obs, (_, carries_ring, logits_ring, aux_ring), _ = base
     rel = P.make_policy(dataclasses.replace(MC, history_retention="relevance",
                                             history_recent=1), SPEC)
     _, carries, logits, aux = _jit(functools.partial(_rollout, rel))(params, obs)
@@ -148,10 +148,18 @@ def test_relevance_retention_in_the_policy(base):
     assert all(t in steps[t] for t in range(T))  # the newest frame is kept
     assert (np.sort(steps, 1) != np.sort(ring, 1)).any(1)[3:].mean() > 0.5
     assert float(jnp.abs(logits[4:] - logits_ring[4:]).max()) > 1e-4
-    # the recorded key frames' times are frames the buffer held at that step
-    held = np.concatenate([np.full((1, MC.history), -1), steps[:-1]])  # before each step
-    ks, kv = np.asarray(aux["key_step"]), np.asarray(aux["key_valid"])
-    assert all(set(ks[t][kv[t]]) <= set(held[t]) for t in range(T))
+    # the recorded key frames' times are frames the buffer held at that step (before the
+    # step's own push), under either rule
+    for buf_steps, a in ((steps, aux), (ring, aux_ring)):
+        held = np.concatenate([np.full((1, MC.history), -1), buf_steps[:-1]])
+        ks, kv = np.asarray(a["key_step"]), np.asarray(a["key_valid"])
+        assert all(set(ks[t][kv[t]]) <= set(held[t]) for t in range(T))
+    # the ring's slot s holds frame t − 1 − ((t − 1 − s) mod H) at step t (H = 3)
+    t = np.arange(1, T)[:, None]
+    idx = np.asarray(aux_ring["key_idx"])[1:]
+    want = t - 1 - ((t - 1 - idx) % MC.history)
+    kv = np.asarray(aux_ring["key_valid"])[1:]
+    np.testing.assert_array_equal(np.asarray(aux_ring["key_step"])[1:][kv], want[kv])
 
 
 def test_gradients_finite(base):

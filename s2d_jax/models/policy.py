@@ -108,15 +108,18 @@ class S2DNet(nn.Module):
         with jax.named_scope("decoder"):
             logits = self.decoder(h_tilde, h_t, m_t, e_loc, carry.instr_tok, carry.instr_mask)
         g = obs.grounding
+        # key_step: the key frames' times τ, read from the buffer DTA read (before this
+        # step's push, which may overwrite a key frame's slot); which frame a slot holds
+        # depends on the retention rule
+        key_step = carry.hist.step[key_idx]
         with jax.named_scope("history_push"):
             hist = dta_lib.push_history(carry.hist, carry.t, h_t, obs.pose_est, g.category,
                                         g.color, phi[k:], phi_ok[k:], g.valid.astype(bool),
                                         query if c.history_retention == "relevance" else None,
                                         c.history_recent)
         carry = carry.replace(hist=hist, graph=graph, loc_ring=ring, t=carry.t + 1)
-        # key_step: the key frames' times τ (the slots' frames depend on the retention rule)
         aux = {"alpha": alpha, "key_idx": key_idx, "key_valid": key_valid,
-               "key_step": carry.hist.step[key_idx], "eta": eta,
+               "key_step": key_step, "eta": eta,
                "loc_active": loc_active, "loc_stagnant": stagnant, "loc_target": loc_target,
                "prompt": prompt, "num_nodes": graph.count, "phi": phi, "phi_ok": phi_ok}
         return carry, logits, aux
