@@ -7,11 +7,11 @@
   frames, either the last H (``retention="recent"``, a ring) or, once full, the H frames of
   the whole episode with the highest relevance logit (``retention="relevance"``: a new frame
   replaces the lowest-scoring one if it scores at least as high), optionally beside the
-  newest R frames (``recent=R``: the last R, and the H − R older frames of highest logit). The query W_q ē depends
-  on the instruction only, so a frame's logit is fixed for the episode, and "relevance"
-  keeps exactly the top-H frames of the full history: its key frames I_t are those of the
-  full buffer, and its α is the full softmax without the H-th-and-lower-ranked tail (a
-  simplification documented in ModelConfig.history_retention);
+  newest R frames (``recent=R``: the last R, and the H − R older frames of highest logit).
+  The query W_q ē depends on the instruction only, so a frame's logit is fixed for the
+  episode, and "relevance" keeps exactly the top-H frames of the full history: its key
+  frames I_t are those of the full buffer, and its α is the full softmax without the tail
+  ranked below H (a simplification documented in ModelConfig.history_retention);
 * I_t = TopK(α, min(K_r, |B_t|)), near-ties going to the newer frame; the cached grounding
   tuples Z_τ of those frames are serialised by ``build_prompt`` (its own structured
   vocabulary below) and m_t = LMEnc(p^rag): a small transformer over the prompt tokens,
@@ -261,7 +261,8 @@ class DTAModule(nn.Module):
         q = nn.Dense(self.d_h, use_bias=False, dtype=dt, name="w_q_hist")(e_bar)
         w_h = self.param("w_h", nn.initializers.lecun_normal(), (self.d_h, self.d_h))
         # (W_q ē)ᵀ W_h h_τ = (W_hᵀ W_q ē)ᵀ h_τ: pull the query back instead of projecting H keys.
-        alpha = relevance_weights(w_h.astype(dt) @ q, buf.h, buf.valid)
+        pulled = w_h.astype(dt) @ q
+        alpha = relevance_weights(pulled, buf.h, buf.valid)
         n_valid = jnp.sum(buf.valid)
         if self.dta:
             w = alpha
@@ -275,7 +276,7 @@ class DTAModule(nn.Module):
         idx, valid = select_key_frames(alpha, buf.valid, self.key_frames, buf.step)
         prompt = build_prompt(buf, idx, valid, pose, t, self.d_sens, self.prompt_len)
         # the logit's query, for push_history's relevance retention (float32: a slot's rank)
-        query = (w_h.astype(dt) @ q).astype(jnp.float32) / math.sqrt(self.d_h)
+        query = pulled.astype(jnp.float32) / math.sqrt(self.d_h)
         if self.sparse_grounding or self.is_initializing():
             lmenc = TextEncoder(VOCAB_SIZE, self.lm_dim, self.num_heads, self.lm_layers,
                                 out_dim=self.d_h, dtype=dt, name="lmenc")
