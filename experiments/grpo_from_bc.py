@@ -11,7 +11,8 @@ the greedy policy and the BC policy on the same episodes. It prints one JSON lin
 variant and writes them all with ``--json``: the evaluation per split and the GRPO
 stage's means of ``train/episode_len``, ``train/sr``, ``train/stop_in_goal``,
 ``reward/<term>`` and ``train/return`` (all iterations, and the last five). Variants that
-change only traced knobs (``reward.*``, ``grpo.clip_eps``, ``grpo.beta``) share one
+change only traced knobs (``reward.*``, ``grpo.clip_eps``, ``grpo.beta``,
+``grpo.temperature``) share one
 compiled trainer.
 """
 
@@ -96,7 +97,7 @@ def run_variant(run_dir, saved_json, cfg, splits, episodes, trainer) -> dict:
     like = clip.init_for(jax.random.PRNGKey(0), cfg.env, cfg.clip)
     clip_params, _ = stage_checkpointer(run_dir, "clip", saved_json).restore(like)
     state = trainer.grpo_init(bc_state.params, clip_params, k_grpo, det)
-    knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c and β (traced)
+    knobs = grpo_knobs(cfg)  # this variant's reward weights, ε_c, β and τ (traced)
     t0, hist = time.time(), []
     for i in range(cfg.grpo.iterations):
         state, m = trainer.grpo_step(state, jax.random.fold_in(k_grpo, i), knobs)

@@ -7,7 +7,7 @@ Two kinds of configuration (DESIGN.md §1.2):
   closed over by ``jax.jit``: a new value compiles new programs;
 * continuous knobs are traced pytree leaves, so a sweep over them is a ``vmap`` rather
   than a recompile: ``NoiseParams`` (an argument of the evaluation and reset functions)
-  and ``RewardParams`` with ``GRPOConfig.clip_eps`` and ``GRPOConfig.beta``, which the
+  and ``RewardParams`` with ``GRPOConfig.clip_eps``, ``.beta`` and ``.temperature``, which the
   trainer passes to its compiled GRPO step as ``rl.grpo_step.GRPOKnobs`` (the config
   holds their default values). ``rl.train.static_config`` names, for the trainer, the
   fields its programs are built from.
@@ -511,8 +511,9 @@ class BCConfig:
 
 @dataclass(frozen=True)
 class GRPOConfig:
-    """GRPO (paper §3.4). Every field is static except ``clip_eps`` and ``beta``: they are
-    the defaults of the step's traced ``GRPOKnobs`` (with ``TrainConfig.reward``)."""
+    """GRPO (paper §3.4). Every field is static except ``clip_eps``, ``beta`` and
+    ``temperature``: they are the defaults of the step's traced ``GRPOKnobs`` (with
+    ``TrainConfig.reward``)."""
 
     iterations: int = 20
     episodes_per_iter: int = 8  # G
@@ -522,6 +523,14 @@ class GRPOConfig:
     lr: float = 3e-4
     clip_eps: float = 0.2
     beta: float = 0.02
+    # Sampling temperature τ of the GRPO rollout. The policy GRPO samples and optimises is
+    # π_τ = softmax(z / τ) of the policy's logits z: the rollout draws from it, and the
+    # ratio, π_old and the KL to π_ref are all taken at the same τ, so the update stays
+    # on-policy. τ = 1 is the paper's π_θ. τ < 1 samples closer to the greedy policy that
+    # evaluation runs (argmax z, which τ does not change): where the sampled policy rarely
+    # succeeds, most groups hold no success and their advantages rank only the dense
+    # shaping terms (docs/RESULTS.md, "`quick` with BC 875 × 8 × 32").
+    temperature: float = 1.0
     eps_adv: float = 1e-6
     gamma: float = 1.0
     max_grad_norm: float = 1.0
@@ -539,7 +548,7 @@ class GRPOConfig:
         _at_least(self, "group_size", 2)
         _require(self.episodes_per_iter % self.minibatches == 0, "GRPOConfig.episodes_per_iter",
                  f"divisible by minibatches={self.minibatches}", self.episodes_per_iter)
-        _positive(self, "lr eps_adv max_grad_norm")
+        _positive(self, "lr eps_adv max_grad_norm temperature")
         _in_range(self, "clip_eps", 0.0, 1.0, (False, False))
         _at_least(self, "beta", 0.0)
         _in_range(self, "gamma", 0.0, 1.0, (False, True))

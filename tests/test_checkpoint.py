@@ -32,6 +32,13 @@ def test_a_field_added_since_the_save_reads_as_its_default(tmp_path):
     # Without defaults (the generic Checkpointer) a missing key is a difference.
     with pytest.raises(ValueError, match=r"key 'bc.image_sigma': saved None, current 0.0"):
         Checkpointer(str(tmp_path / "bc"), now).restore(state)
+    # An older run's own config.json (no bc.image_sigma either) reads the same checkpoint,
+    # as a tool restoring a finished run does, and so does a checkpoint written under it.
+    old = {"seed": 0, "bc": {"steps": 700}, "env": env}
+    restored, _ = Checkpointer(str(tmp_path / "bc"), old, defaults=DEFAULTS).restore(state)
+    np.testing.assert_array_equal(np.asarray(restored["w"]), [0.0, 1.0, 2.0])
+    Checkpointer(str(tmp_path / "bc2"), now, defaults=DEFAULTS).save(1, state)
+    Checkpointer(str(tmp_path / "bc2"), old, defaults=DEFAULTS).restore(state)
     # A changed existing field still stops the restore.
     with pytest.raises(ValueError, match=r"key 'bc.steps': saved 700, current 800"):
         Checkpointer(str(tmp_path / "bc"), {"seed": 0, "bc": {"steps": 800, "image_sigma": 0.0},

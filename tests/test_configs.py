@@ -164,6 +164,7 @@ BAD_VALUES = [
     ("grpo.lr", 0.0, "GRPOConfig.lr"),
     ("grpo.clip_eps", 0.0, "GRPOConfig.clip_eps"),
     ("grpo.beta", -0.1, "GRPOConfig.beta"),
+    ("grpo.temperature", 0.0, "GRPOConfig.temperature"),
     ("grpo.eps_adv", 0.0, "GRPOConfig.eps_adv"),
     ("grpo.gamma", 1.5, "GRPOConfig.gamma"),
     ("grpo.max_grad_norm", 0.0, "GRPOConfig.max_grad_norm"),

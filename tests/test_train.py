@@ -25,7 +25,7 @@ from s2d_jax.rl.train_state import TrainState, guarded_update, make_optimizer
 CFG = apply_overrides(preset("smoke"), {"eval.splits": "val_unseen"})
 BC_STEPS = 200  # more than the preset's: the tests drive bc_step themselves
 N_EVAL = 192  # evaluated in chunks of eval.episodes (the compiled batch size)
-KNOBS = grpo_knobs(CFG)  # the configured reward weights, ε_c and β: the GRPO step's argument
+KNOBS = grpo_knobs(CFG)  # the configured reward weights, ε_c, β and τ: the GRPO step's argument
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +187,7 @@ def test_grpo_step_compiles_once_and_reports(trainer, bc_run, clip_params):
 def fused_collect(trainer):
     """The fused GRPO rollout, jitted once for the module, at the configured knobs."""
     collect = jax.jit(trainer.grpo_collect)
-    return lambda state, key: collect(state, key, KNOBS)
+    return lambda state, key, knobs=KNOBS: collect(state, key, knobs)
 
 
 @pytest.fixture(scope="module")
@@ -240,6 +240,56 @@ def test_grpo_updates_raise_the_surrogate_on_their_batch(trainer, grpo_batch):
     j_back = _objective_at(trainer, state0, add(theta0, delta, -1.0), roll, key)
     assert abs(j_rand) < 0.25 * objs[-1], (j_rand, objs)
     assert j_back < -0.25 * objs[-1], (j_back, objs)
+
+
+def _masked_entropy(logits, mask, tau):
+    """Mean entropy of softmax(logits / τ) over the valid steps, in float64 numpy."""
+    z = np.asarray(logits, np.float64) / tau
+    z = z - z.max(-1, keepdims=True)
+    p = np.exp(z) / np.exp(z).sum(-1, keepdims=True)
+    ent = -(p * np.log(np.maximum(p, 1e-300))).sum(-1)
+    m = np.asarray(mask, np.float64)
+    return float((ent * m).sum() / m.sum())
+
+
+def test_sampling_temperature_is_the_policy_sampled_and_optimised(trainer, grpo_batch,
+                                                                  fused_collect):
+    """grpo.temperature τ (a traced knob: no new compile) is the policy the rollout samples
+    and the update optimises, π_τ = softmax(z / τ). At τ = 1e-3 the sampled action is the
+    argmax of the recorded logits z at every step whose top-two gap exceeds 0.02 (the
+    runner-up then has probability < e^-20); at τ = 1 the same key samples off the argmax
+    somewhere. In the update at θ = π_old the ratio π_τ / π_old,τ is 1 at τ = 0.5 (π_old
+    taken at τ too) and the reported entropy is softmax(z / 0.5)'s, not softmax(z)'s
+    (numpy below)."""
+    state0, key, roll1 = grpo_batch
+    copy = lambda t: jax.tree.map(jnp.copy, t)
+    state = copy(state0)
+    with count_compiles() as compiles:
+        cold = jax.device_get(fused_collect(state, key,
+                                            KNOBS.replace(temperature=jnp.float32(1e-3))))
+    assert compiles["jit(grpo_collect)"] == 0, compiles
+    tr = cold.transitions
+    z, a, mask = np.asarray(tr.logits), np.asarray(tr.action), np.asarray(tr.mask)
+    top2 = np.sort(z, -1)[..., -2:]
+    clear = mask & (top2[..., 1] - top2[..., 0] > 0.02)
+    assert clear.sum() >= 0.8 * mask.sum() > 0, (clear.sum(), mask.sum())
+    np.testing.assert_array_equal(a[clear], z.argmax(-1)[clear])
+    tr1 = jax.device_get(roll1.transitions)  # τ = 1, the same key
+    m1 = np.asarray(tr1.mask)
+    assert (np.asarray(tr1.action) != np.asarray(tr1.logits).argmax(-1))[m1].any()
+    # The update at τ = 0.5 on the τ = 1 batch (E = minibatches = 1: the metrics are those
+    # of θ = π_old = π_ref, before the one update)
+    assert CFG.grpo.epochs == CFG.grpo.minibatches == 1
+    half = KNOBS.replace(temperature=jnp.float32(0.5))
+    mets = {t: jax.device_get(trainer.grpo_update(copy(state0), roll1, key, k)[1])
+            for t, k in ((1.0, KNOBS), (0.5, half))}
+    for t in (1.0, 0.5):
+        np.testing.assert_allclose(mets[t]["grpo/ratio_mean"], 1.0, rtol=1e-5)
+        np.testing.assert_allclose(mets[t]["grpo/kl"], 0.0, atol=1e-6)
+        np.testing.assert_allclose(mets[t]["grpo/entropy"],
+                                   _masked_entropy(tr1.logits, m1, t), rtol=1e-4)
+    # not vacuous: tempering changes the entropy by more than the tolerance
+    assert abs(_masked_entropy(tr1.logits, m1, 0.5) - _masked_entropy(tr1.logits, m1, 1.0)) > 0.01
 
 
 def _scan_lengths(jaxpr, out=None):

@@ -36,11 +36,13 @@ class Checkpointer:
     def __init__(self, directory: str, config_json: dict, max_to_keep: int = 2,
                  defaults: dict | None = None):
         self.directory = os.path.abspath(directory)
-        self._config = json.loads(json.dumps(config_json))
         # The configuration's field defaults (same layout): what a saved JSON that lacks a
-        # key, written before that field existed, ran with.
+        # key, written before that field existed, ran with. They fill the checkpoint's saved
+        # configuration and this one alike: a tool that reads an older run's config.json
+        # (experiments.grpo_from_bc, bc_diagnosis) asks for what that run ran with.
         self._defaults = (json.loads(json.dumps(defaults, default=float))
                           if defaults is not None else None)
+        self._config = with_defaults(json.loads(json.dumps(config_json)), self._defaults)
         self._mngr = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))

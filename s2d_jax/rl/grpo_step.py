@@ -18,8 +18,8 @@ Static (closed over; a new value compiles a new step): G, M, E, minibatches, hor
 replay, γ, ε_A, the learning-rate schedule, the reward window w, the semantic-reward form
 and every env and model shape. Traced (arguments): the state (the frozen ψ and detector
 in it), the PRNG key and
-:class:`GRPOKnobs` (the reward's λ weights and thresholds, the clip ε_c and the KL weight
-β), so a sweep over seeds or over these knobs is a ``jax.vmap`` of one compiled step.
+:class:`GRPOKnobs` (the reward's λ weights and thresholds, the clip ε_c, the KL weight
+β and the sampling temperature τ), so a sweep over seeds or over these knobs is a ``jax.vmap`` of one compiled step.
 """
 
 from __future__ import annotations
@@ -46,16 +46,21 @@ class GRPOKnobs:
     reward: RewardParams  # λ weights and thresholds of the composite reward, [] each
     clip_eps: jnp.ndarray  # [] ε_c of the clipped surrogate
     beta: jnp.ndarray  # [] β, weight of the exact KL(π_θ ‖ π_ref)
+    # [] τ: the rollout samples π_τ = softmax(z / τ) and the update optimises the same π_τ
+    # (ratio, π_old and KL at τ; GRPOConfig.temperature says why)
+    temperature: jnp.ndarray
 
 
 def grpo_knobs(config: TrainConfig, reward: RewardParams | None = None,
-               clip_eps=None, beta=None) -> GRPOKnobs:
-    """The knobs ``config`` sets (``config.reward``, ``grpo.clip_eps``, ``grpo.beta``),
-    any of them replaced, as float32 arrays: a Python float would be a weakly typed
-    leaf, another signature to ``jit``."""
+               clip_eps=None, beta=None, temperature=None) -> GRPOKnobs:
+    """The knobs ``config`` sets (``config.reward``, ``grpo.clip_eps``, ``grpo.beta``,
+    ``grpo.temperature``), any of them replaced, as float32 arrays: a Python float would
+    be a weakly typed leaf, another signature to ``jit``."""
+    g = config.grpo
     knobs = GRPOKnobs(reward=config.reward if reward is None else reward,
-                      clip_eps=config.grpo.clip_eps if clip_eps is None else clip_eps,
-                      beta=config.grpo.beta if beta is None else beta)
+                      clip_eps=g.clip_eps if clip_eps is None else clip_eps,
+                      beta=g.beta if beta is None else beta,
+                      temperature=g.temperature if temperature is None else temperature)
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), knobs)
 
 
@@ -147,7 +152,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
     def parts(params, ref_params, clip_params, txt_emb, knobs: GRPOKnobs):
         """The sampling agent π_old (π_ref beside it) and the reward hook."""
         agent = rollout.policy_agent(policy, params, "sample", ref_params=ref_params,
-                                     record_carry=stored)
+                                     record_carry=stored, temperature=knobs.temperature)
         return agent, reward_hook(clip_params, txt_emb, knobs.reward)
 
     def mask_invalid(roll, valid):
@@ -194,9 +199,12 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
         tr = jax.lax.stop_gradient(roll.transitions)
         returns = grpo.discounted_returns(tr.extras["total"], tr.mask, g_cfg.gamma)
         adv = grpo.group_advantages(returns.reshape(n_groups, m), g_cfg.eps_adv)
-        logp_all = jax.nn.log_softmax(tr.logits, axis=-1)
+        # π_old, π_θ and π_ref all at the rollout's temperature: the policy sampled is the
+        # policy optimised (GRPOKnobs.temperature)
+        tau = knobs.temperature
+        logp_all = jax.nn.log_softmax(tr.logits / tau, axis=-1)
         logp_old = jnp.take_along_axis(logp_all, tr.action[..., None], axis=-1)[..., 0]
-        ref_logits = tr.aux["ref_logits"]  # π_ref along the same observations
+        ref_logits = tr.aux["ref_logits"] / tau  # π_ref along the same observations
         n_mb = g_cfg.minibatches
         mb_g = n_groups // n_mb
 
@@ -214,7 +222,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
             else:
                 logits = bc.replay_logits(policy, params, obs, view)
             gm = lambda x: to_groups(select(x, idx), mb_g)
-            return grpo.grpo_loss(to_groups(logits, mb_g), gm(tr.action), gm(logp_old),
+            return grpo.grpo_loss(to_groups(logits / tau, mb_g), gm(tr.action), gm(logp_old),
                                   gm(ref_logits), adv[idx], gm(tr.mask), knobs.clip_eps,
                                   knobs.beta)
 

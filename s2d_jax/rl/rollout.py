@@ -121,10 +121,13 @@ def positions(rollout: Rollout) -> jnp.ndarray:
 
 
 def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None = None,
-                 beta: float = 0.0, ref_params=None, record_carry: bool = False) -> Agent:
+                 beta: float = 0.0, ref_params=None, record_carry: bool = False,
+                 temperature=1.0) -> Agent:
     """The S2D policy as an agent.
 
-    mode ``"sample"`` draws from π, ``"greedy"`` takes argmax (evaluation).
+    mode ``"sample"`` draws from π_τ = softmax(logits / ``temperature``) (a float or a
+    traced [] array; ``Act.logits`` stays the untempered logits), ``"greedy"`` takes
+    argmax (evaluation).
     With ``expert_preset`` the expert runs beside the policy to label every
     state; with probability ``beta`` the policy's action is executed instead of
     the expert's (DAgger mixing; ``beta = 0`` is pure teacher forcing).
@@ -165,7 +168,7 @@ def policy_agent(policy, params, mode: str = "sample", expert_preset: str | None
         if mode == "greedy":
             action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         else:
-            action = jax.random.categorical(key, logits).astype(jnp.int32)
+            action = jax.random.categorical(key, logits / temperature).astype(jnp.int32)
         label = action
         if expert_preset is not None:
             ec, label = _expert_actions(ec, state, expert_preset)

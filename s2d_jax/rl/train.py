@@ -7,7 +7,7 @@ builders' pure functions into a :class:`Trainer`:
   ``bc.chunk`` > 0 the state carries the streamed episodes, which ``bc_init`` starts);
 * ``grpo_step(state, key, knobs) -> (state, metrics)`` (:mod:`s2d_jax.rl.grpo_step`): one
   ``jax.jit`` program from the group rollout to the last minibatch update; ``knobs``
-  (:class:`~s2d_jax.rl.grpo_step.GRPOKnobs`: reward weights, ε_c, β) are traced, and
+  (:class:`~s2d_jax.rl.grpo_step.GRPOKnobs`: reward weights, ε_c, β, τ) are traced, and
   ``trainer.grpo_knobs`` holds the configured ones;
 * ``evaluate(params, episodes, key, noise, perception) -> per-episode metrics`` and its
   relatives
@@ -78,7 +78,8 @@ def static_config(config: TrainConfig) -> TrainConfig:
     runs inside the steps). Reset: the seed, the logging, evaluation and checkpoint
     cadences, the evaluation section, the encoder's and the detector's training (or the
     pretrained files they come from), and what the GRPO step takes as traced
-    ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``). Two configs
+    ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``,
+    ``grpo.temperature``). Two configs
     with equal static parts can share one trainer.
     """
     g0 = GRPOConfig()
@@ -91,7 +92,7 @@ def static_config(config: TrainConfig) -> TrainConfig:
                                    lr=d.detect.lr, episodes=d.detect.episodes,
                                    pretrained=d.detect.pretrained),
         grpo=dataclasses.replace(config.grpo, clip_eps=g0.clip_eps, beta=g0.beta,
-                                 eval_every=g0.eval_every))
+                                 temperature=g0.temperature, eval_every=g0.eval_every))
 
 
 def make_train(config: TrainConfig, mesh: Mesh | None = None) -> Trainer:
