@@ -277,6 +277,14 @@ class TaskConfig:
     # "descend" mean exactly this many metres and a level opening keeps z₀
     # (z_c ∈ {z₀ − s, z₀, z₀ + s} within the altitude range), so the words decide it.
     stated_climb: float = 0.0
+    # The opening also says which way to leave the start (envs/routes.py): "turn left and",
+    # "turn right and" or "turn around and" when the route's first leg lies more than 45°
+    # from the start heading (left / right: 45°–135°; around: beyond 135°), nothing when it
+    # lies within 45°. Without it the start heading is drawn at random and "fly along the
+    # road" does not say which way along it: with hide_first_landmark nothing in view says
+    # it either, and the first leg is a guess the expert never has to make. Real AerialVLN
+    # and OpenFly instructions are written from the start view and say so.
+    stated_heading: bool = False
 
     def __post_init__(self):
         _at_least(self, "duplicate_landmarks min_repeats", 0)
@@ -681,10 +689,12 @@ AERIALVLN_ENV = EnvConfig(
 # turns at a later one, and the first landmark is out of the start views. The opening's
 # climb is a fixed 10 m (5 vertical steps), so that how far to climb is in the words: with
 # z_c unstated a cloned policy left the route's altitude in its first steps (docs/RESULTS.md,
-# "AerialVLN on one NVIDIA H200").
+# "AerialVLN on one NVIDIA H200"). The opening states the turn out of the start heading
+# (TaskConfig.stated_heading): with the first landmark hidden, nothing else says which way
+# along the street the route begins.
 AERIALVLN_TASK = dataclasses.replace(AERIALVLN_ENV.task, duplicate_landmarks=4,
                                      pass_then_turn=True, hide_first_landmark=True,
-                                     stated_climb=10.0)
+                                     stated_climb=10.0, stated_heading=True)
 # Horizon of BC and GRPO on aerialvln: covers the 95th percentile of the expert's actions
 # over train episodes (measured with rl.route_report.expert_steps; README, "AerialVLN").
 AERIALVLN_HORIZON = 200

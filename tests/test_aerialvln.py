@@ -61,7 +61,11 @@ def test_stated_cruise_by_hand(z0, u, want):
 
 
 def _opening(words: list[str]) -> str:
-    """The opening clause's kind from its first words (language.TEMPLATES)."""
+    """The opening clause's kind from its first words (language.TEMPLATES), after the
+    stated turn out of the start heading ("turn left and ...", TaskConfig.stated_heading;
+    no opening begins with "turn")."""
+    if words[0] == "turn":
+        words = words[words.index("and") + 1:]
     if words[0] in ("climb", "take", "ascend") or words[:2] == ["go", "up"]:
         return "climb"
     if words[0] in ("descend", "lower") or words[:2] == ["go", "down"]:

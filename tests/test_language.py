@@ -108,3 +108,26 @@ def test_instruction_shortest_phrasing():
                     "above the red fountain.")
     # 17 words + "." + BOS + EOS = 20
     assert int(need) == int(np.asarray(mask).sum()) == 20
+
+
+@pytest.mark.parametrize("turn, variant, prefix", [
+    (L.START_AHEAD, 0, ""), (L.START_LEFT, 0, "turn left and "),
+    (L.START_RIGHT, 0, "turn right and "), (L.START_RIGHT, 1, "turn to your right and "),
+    (L.START_AROUND, 0, "turn around and "), (L.START_AROUND, 1, "turn back and ")])
+def test_instruction_states_the_turn_out_of_the_start(turn, variant, prefix):
+    """The stated start turn goes before the opening, in the opening's variant; START_AHEAD
+    adds nothing (the same tokens as no start turn at all)."""
+    lm = jax.vmap(L.describe)(jnp.asarray([2, 1]), jnp.asarray([2, 0]))
+    var = jnp.zeros(7, jnp.int32).at[0].set(variant)
+    args = (var, jnp.asarray(0), jnp.asarray([0, 1]), jnp.asarray([L.RIGHT, L.LEFT]), lm,
+            jnp.asarray([True, False]), jnp.asarray(0),
+            L.describe(jnp.asarray(1), jnp.asarray(0)), 40)
+    ids, mask, need = L.instruction(*args, start_turn=jnp.asarray(turn))
+    # opening variant 0 "follow the street", 1 "fly along the road" (sorted by length)
+    opening = ("follow the street", "fly along the road")[variant]
+    rest = " then turn right at the blue clock tower then stop above the red fountain."
+    assert V.decode(ids, mask) == prefix + opening + rest
+    plain = L.instruction(*args)
+    assert int(need) == int(plain[2]) + len(prefix.split())
+    if turn == L.START_AHEAD:
+        np.testing.assert_array_equal(np.asarray(ids), np.asarray(plain[0]))

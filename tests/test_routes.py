@@ -211,3 +211,22 @@ def test_invalid_routes_are_resampled_or_refused():
     bad = np.flatnonzero(~ok)
     with pytest.raises(ValueError, match=rf"split 'val_unseen': episode\(s\) \[{bad[0]}"):
         splits.make_split("val_unseen", B, cfg)
+
+
+@pytest.mark.parametrize("yaw_deg, first_dir, want", [
+    # rel = angle of first_dir minus yaw, in (-180, 180]; > 0 is counter-clockwise (left)
+    (0, (1, 0), language.START_AHEAD),  # rel 0
+    (0, (0, 1), language.START_LEFT),  # rel +90
+    (0, (0, -1), language.START_RIGHT),  # rel -90
+    (0, (-1, 0), language.START_AROUND),  # rel 180
+    (45, (1, 0), language.START_AHEAD),  # rel -45: the boundary is ahead
+    (60, (1, 0), language.START_RIGHT),  # rel -60
+    (135, (1, 0), language.START_AROUND),  # rel -135: the boundary is around
+    (120, (1, 0), language.START_RIGHT),  # rel -120
+    (270, (-1, 0), language.START_RIGHT),  # rel 180 - 270 = -90
+    (315, (0, 1), language.START_AROUND),  # rel 90 - 315 = -225 = +135
+])
+def test_start_turn_code_by_hand(yaw_deg, first_dir, want):
+    code = routes.start_turn_code(jnp.float32(np.radians(yaw_deg)), jnp.asarray(first_dir))
+    assert int(code) == want
+

@@ -172,7 +172,7 @@ def test_sampled_episodes_obey_the_rules(hard_episodes):
     vocab = language.default_vocabulary()
     colours = {vocab.index[c] for c in interface.COLORS}
     nxt = vocab.index["next"]
-    n_next = 0
+    n_next, kinds = 0, set()
     for b in range(16):
         tok, sc = eps.tokens[b], jax.tree.map(lambda x, b=b: x[b], eps.scene)
         text = routes.instruction_text(tok, eps.token_mask[b])
@@ -195,4 +195,20 @@ def test_sampled_episodes_obey_the_rules(hard_episodes):
                 cfg.camera, jax.random.PRNGKey(0))[2]) == s)) for k in range(4)]
             seen.append(max(px) < cfg.perception.min_pixels)
         assert any(seen), (b, text)
+        # stated_heading: the opening names the turn from the start heading to the first
+        # leg, the street from the start to the first sub-goal's intersection
+        v = eps.subgoals[b, 0, :2] - eps.start_pose[b, :2]
+        rel = np.degrees(np.arctan2(v[1], v[0]) - eps.start_pose[b, 3])
+        rel = (rel + 180.0) % 360.0 - 180.0  # [-180, 180)
+        side = "left" if rel > 0 else "right"
+        if abs(rel) <= 45.0 + 1e-3:
+            want, kind = (), "ahead"
+            assert not text.startswith("turn"), (rel, text)
+        elif abs(rel) < 135.0 - 1e-3:
+            want, kind = (f"turn {side} and ", f"turn to your {side} and "), "side"
+        else:
+            want, kind = ("turn around and ", "turn back and "), "around"
+        assert not want or text.startswith(want), (rel, text)
+        kinds.add(kind)
     assert n_next >= 1  # over 16 episodes the order rule is exercised
+    assert len(kinds) == 3, kinds  # ahead, a side turn and turning around all occur

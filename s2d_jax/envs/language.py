@@ -41,6 +41,9 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
                    "go up and follow the street", "ascend a little and fly along the street"),
     "open_descend": ("descend and fly along the road", "go down and follow the street",
                      "lower your altitude and fly along the street"),
+    # The turn out of the start heading, before the opening (TaskConfig.stated_heading)
+    "start_side": ("turn {dir} and", "turn to your {dir} and"),
+    "start_back": ("turn around and", "turn back and"),
     "turn": ("turn {dir} at the {lm}", "at the {lm} , turn {dir}", "make a {dir} turn at the {lm}",
              "when you reach the {lm} , turn {dir}"),
     "pass": ("pass the {lm} on your {dir}", "go straight past the {lm} on your {dir}",
@@ -59,6 +62,9 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
     "end": (".",),
 }
 OPEN_KINDS = ("open_level", "open_climb", "open_descend")
+START_KINDS = ("start_side", "start_back")
+# start_turn codes of :func:`instruction` (TaskConfig.stated_heading)
+START_AHEAD, START_LEFT, START_RIGHT, START_AROUND = 0, 1, 2, 3
 MOVE_KINDS = ("turn", "pass", "arrive")
 GOAL_KINDS = ("goal_above", "goal_climb", "goal_lower", "goal_beside")
 _VIEW_WORDS = ("a", "an", "and")
@@ -265,7 +271,7 @@ def render(kinds: str | tuple[str, ...], variant: jnp.ndarray | int,
 
 
 def instruction(variants: jnp.ndarray | None, open_kind, move_kind, move_dir, move_lm,
-                move_valid, goal_kind, goal_lm, max_len: int):
+                move_valid, goal_kind, goal_lm, max_len: int, start_turn=None):
     """Tokens of a route instruction: opening, one clause per sub-goal, goal clause, ".".
 
     open_kind [] index into OPEN_KINDS; move_kind [G] into MOVE_KINDS, move_dir [G]
@@ -274,12 +280,21 @@ def instruction(variants: jnp.ndarray | None, open_kind, move_kind, move_dir, mo
     GOAL_KINDS, goal_lm (ids [W], mask [W]) (W = 3 for :func:`describe`, 4 for
     :func:`with_next`). ``variants`` [2G+3] int ≥ 0 pick the
     phrasings (opening, G connectors, G moves, goal connector, goal); None = all
-    shortest. Clauses are joined by "then" connectors. Returns :func:`pack`'s
-    ``(ids [max_len], mask, needed)``.
+    shortest. Clauses are joined by "then" connectors. ``start_turn`` [] int (START_AHEAD,
+    START_LEFT, START_RIGHT or START_AROUND) prefixes the opening with the turn out of the
+    start heading ("turn left and ...", in the opening's variant; nothing for START_AHEAD);
+    None leaves the grammar without it. Returns :func:`pack`'s ``(ids [max_len], mask,
+    needed)``.
     """
     g = move_kind.shape[0]
     var = jnp.zeros((2 * g + 3,), jnp.int32) if variants is None else variants
-    pieces = [render(OPEN_KINDS, var[0], which=open_kind)]
+    pieces = []
+    if start_turn is not None:
+        turn = jnp.asarray(start_turn, jnp.int32)
+        ids, ok = render(START_KINDS, var[0], direction=jnp.where(turn == START_RIGHT, RIGHT, LEFT),
+                         which=(turn == START_AROUND).astype(jnp.int32))
+        pieces.append((ids, ok & (turn != START_AHEAD)))
+    pieces.append(render(OPEN_KINDS, var[0], which=open_kind))
     con = jax.vmap(lambda v: render("then", v))(var[1:1 + g])
     mov = jax.vmap(lambda v, i, mk, d, k: render(MOVE_KINDS, v, (i, mk), d, k))(
         var[1 + g:1 + 2 * g], move_lm[0], move_lm[1], move_dir, move_kind)

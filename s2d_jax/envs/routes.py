@@ -144,6 +144,22 @@ def _densify(verts, vvalid, spacing: float, num_rows: int):
     return rows, total, live, seg
 
 
+def start_turn_code(yaw0, first_dir) -> jnp.ndarray:
+    """[] int32 :data:`language.START_*` code of the turn from the start heading ``yaw0``
+    (radians) to the route's first leg, the street direction ``first_dir`` [2] (integer
+    unit vector) from the start toward the first sub-goal: ahead within 45°, left or right
+    (counter-clockwise: left) within 45°–135°, around beyond 135°."""
+    f = jnp.stack([jnp.cos(yaw0), jnp.sin(yaw0)])
+    d = first_dir.astype(jnp.float32)
+    rel = jnp.degrees(jnp.arctan2(actions.cross2(f, d), jnp.dot(f, d)))  # (-180, 180]
+    a = jnp.abs(rel)
+    # 1e-3°: headings are multiples of the turn increment, so |rel| = 45 exactly is "ahead"
+    # and 135 exactly "around" whatever the float rounding of cos / sin.
+    side = jnp.where(rel > 0, language.START_LEFT, language.START_RIGHT)
+    return jnp.where(a <= 45.0 + 1e-3, language.START_AHEAD,
+                     jnp.where(a < 135.0 - 1e-3, side, language.START_AROUND)).astype(jnp.int32)
+
+
 def _expert_cost(live, seg, yaw0, preset: str):
     """Upper estimate of the expert's actions along the route's segments [V−1, 3]."""
     mo = actions.motion(preset)
@@ -257,7 +273,9 @@ def _candidate(u, scene: Scene, cfg: EnvConfig):
                          jnp.where(zc - zg > mo["vstep"], G_LOWER, G_ABOVE))
     neutral = u[7] < 0.4
     goal_kind = jnp.where(above, jnp.where(neutral, G_ABOVE, vertical), G_BESIDE)
-    args = (open_kind, move, move_dir, move_lm, sub_valid, goal_kind, goal_lm, t.max_tokens)
+    start_turn = start_turn_code(yaw0, u_in[0]) if t.stated_heading else None
+    args = (open_kind, move, move_dir, move_lm, sub_valid, goal_kind, goal_lm, t.max_tokens,
+            start_turn)
     # Drawn phrasings, or all-shortest ones when those do not fit (one batched render).
     both = jnp.stack([variants, jnp.zeros_like(variants)])
     ids, mask, need = jax.vmap(lambda v: language.instruction(v, *args))(both)
