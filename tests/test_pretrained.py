@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from s2d_jax.configs import apply_overrides, preset
+from s2d_jax.configs import TaskConfig, apply_overrides, preset
 from s2d_jax.rl import clip, detect, pretrained
 
 
@@ -53,6 +53,23 @@ def test_check_stops_on_a_missing_file_or_other_views_naming_both(tmp_path):
     os.remove(pretrained.info_file(path))
     with pytest.raises(ValueError, match=r"its record .*p\.json' does not exist"):
         pretrained.check(cfg)
+
+
+def test_a_field_added_since_the_files_were_trained_reads_as_its_default(tmp_path):
+    """Files trained before env.task.stated_heading existed (their record lacks the key)
+    were trained under its default, False: they fit a run at False and not one at True."""
+    base = preset("smoke")
+    assert TaskConfig().stated_heading is False and base.env.task.stated_heading is False
+    path = str(tmp_path / "old_detect.msgpack")
+    old = pretrained.trained_for(base)
+    del old["env.task.stated_heading"]
+    pretrained.write_info(path, {"trained_for": old})
+    open(path, "wb").close()
+    cfg = apply_overrides(base, {"detect.pretrained": path})
+    assert set(pretrained.check(cfg)) == {"detect"}
+    with pytest.raises(ValueError, match=r"old_detect\.msgpack' was trained for "
+                                         r"env\.task\.stated_heading=False, this run has True"):
+        pretrained.check(apply_overrides(cfg, {"env.task.stated_heading": "true"}))
 
 
 def test_the_main_job_refuses_a_missing_pretrained_file_before_any_work(tmp_path, capsys):

@@ -110,15 +110,19 @@ def check(config: TrainConfig) -> dict:
     """Stop before any work if a pretrained file ``config`` names is missing or was trained
     for other views or instructions (:func:`trained_for`). Returns ``{kind: record}``."""
     want = trained_for(config)
+    # A key a record lacks names a field added since the files were trained: they were
+    # trained under its default (the field's dataclass default), as a checkpoint is read.
+    defaults = trained_for(TrainConfig())
     records = {}
     for kind, path in used(config).items():
         record = read_info(path)
         got = record["trained_for"]
         for key, value in want.items():
-            if key not in got or got[key] != value:
+            had = got[key] if key in got else defaults.get(key, "(absent)")
+            if had != value:
                 raise ValueError(
                     f"pretrained perception {path!r} was trained for {key}="
-                    f"{got.get(key, '(absent)')!r}, this run has {value!r}; set "
+                    f"{had!r}, this run has {value!r}; set "
                     f"{kind}.pretrained= (empty) to train it in the run instead")
         records[kind] = record
     return records
