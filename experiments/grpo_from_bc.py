@@ -12,8 +12,7 @@ variant and writes them all with ``--json``: the evaluation per split and the GR
 stage's means of ``train/episode_len``, ``train/sr``, ``train/stop_in_goal``,
 ``reward/<term>`` and ``train/return`` (all iterations, and the last five). Variants that
 change only traced knobs (``reward.*``, ``grpo.clip_eps``, ``grpo.beta``,
-``grpo.temperature``) share one
-compiled trainer.
+``grpo.temperature``) share one compiled trainer.
 """
 
 from __future__ import annotations

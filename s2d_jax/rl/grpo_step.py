@@ -17,9 +17,9 @@ GRPO updates against the frozen BC reference (paper §3.4).
 Static (closed over; a new value compiles a new step): G, M, E, minibatches, horizon T,
 replay, γ, ε_A, the learning-rate schedule, the reward window w, the semantic-reward form
 and every env and model shape. Traced (arguments): the state (the frozen ψ and detector
-in it), the PRNG key and
-:class:`GRPOKnobs` (the reward's λ weights and thresholds, the clip ε_c, the KL weight
-β and the sampling temperature τ), so a sweep over seeds or over these knobs is a ``jax.vmap`` of one compiled step.
+in it), the PRNG key and :class:`GRPOKnobs` (the reward's λ weights and thresholds, the
+clip ε_c, the KL weight β and the sampling temperature τ), so a sweep over seeds or over
+these knobs is a ``jax.vmap`` of one compiled step.
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ import os
 
 from s2d_jax.configs import TrainConfig
 from s2d_jax.rl.checkpoint import PARAMS_FILE_SUFFIX as SUFFIX
+from s2d_jax.rl.checkpoint import with_defaults
 
 ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets")
 KINDS = ("clip", "detect")
@@ -116,13 +117,12 @@ def check(config: TrainConfig) -> dict:
     records = {}
     for kind, path in used(config).items():
         record = read_info(path)
-        got = record["trained_for"]
+        got = with_defaults(record["trained_for"], defaults)
         for key, value in want.items():
-            had = got[key] if key in got else defaults.get(key, "(absent)")
-            if had != value:
+            if key not in got or got[key] != value:
                 raise ValueError(
                     f"pretrained perception {path!r} was trained for {key}="
-                    f"{had!r}, this run has {value!r}; set "
+                    f"{got.get(key, '(absent)')!r}, this run has {value!r}; set "
                     f"{kind}.pretrained= (empty) to train it in the run instead")
         records[kind] = record
     return records

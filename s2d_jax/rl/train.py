@@ -79,8 +79,7 @@ def static_config(config: TrainConfig) -> TrainConfig:
     cadences, the evaluation section, the encoder's and the detector's training (or the
     pretrained files they come from), and what the GRPO step takes as traced
     ``GRPOKnobs`` (the reward weights, ``grpo.clip_eps``, ``grpo.beta``,
-    ``grpo.temperature``). Two configs
-    with equal static parts can share one trainer.
+    ``grpo.temperature``). Two configs with equal static parts can share one trainer.
     """
     g0 = GRPOConfig()
     d = TrainConfig()
