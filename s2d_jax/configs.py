@@ -699,14 +699,16 @@ AERIALVLN_TASK = dataclasses.replace(AERIALVLN_ENV.task, duplicate_landmarks=4,
 # over train episodes (measured with rl.route_report.expert_steps; README, "AerialVLN").
 AERIALVLN_HORIZON = 200
 # LOC's stagnation window Δ on aerialvln (steps with no newly explored node before I_loc
-# fires, Eq. loc_score). Its 15° turns make a right-angle corner 6 steps in place, so the
-# default Δ = 6 fired at the expert's own corners: flown by the expert (val_unseen, 64
-# episodes) I_loc fired 9.75 times an episode, in every episode, 92 % of the 6 steps before
-# each firing being turns. Δ = 12 is two corners of turning, as 6 is at openfly's 30°
-# turns: the expert then trips it 0.11 times an episode (in 9 % of episodes), as openfly's
-# expert does at 6 (0.11, 11 %). Measured 8: 2.0, 10: 0.61 (docs/RESULTS.md, "LOC's
-# window on AerialVLN"; tests/test_loc.py).
-AERIALVLN_STAGNATION = 12
+# fires, Eq. loc_score): 6, openfly's, and ModelConfig's default. Its 15° turns make a
+# right-angle corner 6 steps in place, so at 6 I_loc fires at the expert's own corners:
+# flown by the expert (val_unseen, 64 episodes) 9.75 times an episode, 92 % of the 6 steps
+# before a firing being turns; at 12 only 0.11 times, as openfly's expert at 6
+# (tests/test_loc.py). 12 was the preset's window for that reason, but a trained policy did
+# better at 6: one H100, seed 0, stated heading, the same run but for Δ, BC val_unseen SR
+# 22.3 % against 18.8 %, after GRPO 19.9 against 15.6, higher on 5 of the 6 split rows
+# (docs/RESULTS.md, "AerialVLN with the start's turn stated"). At 6, LOC acts on aerialvln
+# as a cue at the end of a turn in place as well as when the agent is stuck.
+AERIALVLN_STAGNATION = 6
 
 _PRESETS: dict[str, TrainConfig] = {
     # 2-core CPU (docs/RESULTS.md has the wall clock and the seed range); 32x32 views, d_h 64.
