@@ -57,27 +57,43 @@ def start_sweep_runs() -> tuple:
                         stderr=log("stderr.txt")), out
 
 
+def start_aerialvln_smoke() -> tuple:
+    """(process, output directory) of tests/scripts/aerialvln_smoke.py, its output in
+    files there."""
+    out = tempfile.mkdtemp(prefix="s2d_aerialvln_smoke_")
+    log = lambda name: open(os.path.join(out, name), "w")
+    return start_script("aerialvln_smoke.py", out, CACHE_DIR, stdout=log("stdout.txt"),
+                        stderr=log("stderr.txt")), out
+
+
+# Subprocess runs started when the session starts: (config attribute, the test module that
+# reads it, its starter).
+_EARLY = (("_sharded_step", "test_sharding", lambda: start_script("sharded_step.py", CACHE_DIR)),
+          ("_sweep_runs", "test_sweep", start_sweep_runs),
+          ("_aerialvln_smoke", "test_aerialvln", start_aerialvln_smoke))
+
+
 def pytest_configure(config):
     """Start the subprocesses of the slow subprocess tests at once: they compile on the
     second core while the rest of the suite runs, and their tests collect the results —
-    the sharded steps (``tests/test_sharding.py``) and the tiny sweeps
-    (``tests/test_sweep.py``)."""
-    if _selects(config, "test_sharding"):
-        config._sharded_step = start_script("sharded_step.py", CACHE_DIR)
-    if _selects(config, "test_sweep"):
-        config._sweep_runs = start_sweep_runs()
+    the sharded steps (``tests/test_sharding.py``), the tiny sweeps
+    (``tests/test_sweep.py``) and the aerialvln smoke pipeline (``tests/test_aerialvln.py``)."""
+    for attr, module, start in _EARLY:
+        if _selects(config, module):
+            setattr(config, attr, start())
 
 
 def pytest_unconfigure(config):
     proc = getattr(config, "_sharded_step", None)
     if proc is not None and proc.poll() is None:
         proc.kill()
-    runs = getattr(config, "_sweep_runs", None)
-    if runs is not None:
-        if runs[0].poll() is None:
-            runs[0].kill()
-            runs[0].wait()
-        shutil.rmtree(runs[1], ignore_errors=True)
+    for attr in ("_sweep_runs", "_aerialvln_smoke"):
+        runs = getattr(config, attr, None)
+        if runs is not None:
+            if runs[0].poll() is None:
+                runs[0].kill()
+                runs[0].wait()
+            shutil.rmtree(runs[1], ignore_errors=True)
 
 
 @pytest.fixture(autouse=True, scope="module")

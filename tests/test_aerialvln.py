@@ -3,7 +3,6 @@ the entry point and the whole pipeline's CPU smoke (experiments.grpo_aerialvln).
 
 import json
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -113,47 +112,51 @@ def test_entry_point_defaults_to_the_aerialvln_preset(capsys):
     assert "grpo_aerialvln" in out and "(default) 64x64" in out
 
 
-def test_aerialvln_smoke_runs_the_whole_pipeline(tmp_path):
+def test_aerialvln_smoke_runs_the_whole_pipeline(request):
     """clip -> detect -> bc -> grpo -> eval on the aerialvln_smoke preset; the AerialVLN
-    protocol in every output; the long-horizon GRPO step compiles once. Its wall time is
-    printed and recorded in docs/RESULTS.md, not asserted (it depends on the machine's
-    load and the compilation cache: tests never time themselves)."""
-    from s2d_jax.experiment import run
-    from s2d_jax.rl.train import make_train
+    protocol in every output; the long-horizon GRPO step compiles once. It runs in
+    tests/scripts/aerialvln_smoke.py, started by conftest.py when the session starts (or
+    here, when the session did not select this module by name), so that it compiles on the
+    second core. Its wall time is printed and recorded in docs/RESULTS.md, not asserted (it
+    depends on the machine's load and the compilation cache: tests never time themselves)."""
+    from conftest import start_aerialvln_smoke
 
-    cfg = preset("aerialvln_smoke")
-    t0 = time.time()
-    trainer = make_train(cfg)
-    results = run(cfg, str(tmp_path), progress=False, trainer=trainer)
-    wall = time.time() - t0
-    print(f"aerialvln_smoke wall time: {wall:.1f} s")
-    assert trainer.traces["grpo_step"] == 1 and trainer.traces["bc_step"] == 1
-    with open(tmp_path / "results.json") as f:
+    started = getattr(request.config, "_aerialvln_smoke", None)
+    if started is None:
+        request.config._aerialvln_smoke = started = start_aerialvln_smoke()  # unconfigure
+    proc, out = started                                                      # cleans up
+    rc = proc.wait(timeout=900)
+    if rc != 0:
+        with open(os.path.join(out, "stderr.txt")) as f:
+            pytest.fail(f"tests/scripts/aerialvln_smoke.py exited {rc}:\n{f.read()[-4000:]}")
+    with open(os.path.join(out, "summary.json")) as f:
+        summary = json.load(f)
+    print(f"aerialvln_smoke wall time: {summary['wall_s']:.1f} s")
+    assert summary["traces"]["grpo_step"] == 1 and summary["traces"]["bc_step"] == 1
+    run_dir = os.path.join(out, "run")
+    with open(os.path.join(run_dir, "results.json")) as f:
         saved = json.load(f)
-    assert saved == json.loads(json.dumps(results))
+    assert saved == summary["results"]
     keys = {"ne", "sr", "osr", "ndtw", "sdtw", "episodes"}
     assert keys <= set(saved["val_unseen"])
     for name in ("random", "stop", "forward", "expert", "bc"):
         assert keys <= set(saved["baselines"][name]["val_unseen"]), name
     assert saved["baselines"]["expert"]["val_unseen"]["sr"] >= 75.0  # 4 episodes
     assert saved["baselines"]["stop"]["val_unseen"]["sr"] == 0.0
-    table = (tmp_path / "results.md").read_text()
+    with open(os.path.join(run_dir, "results.md")) as f:
+        table = f.read()
     assert "nDTW" in table and "SDTW" in table and "in x/y" in table
     for name in ("curves_bc.png", "curves_grpo.png", "birdseye_val_unseen.png", "frames_dta.png"):
-        assert os.path.getsize(tmp_path / "plots" / name) > 0, name
-    recs = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+        assert os.path.getsize(os.path.join(run_dir, "plots", name)) > 0, name
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        recs = [json.loads(line) for line in f]
     assert any(r["stage"] == "grpo" and "eval/sr" in r for r in recs)
     assert max(r.get("train/episode_len", 0) for r in recs) <= AERIALVLN_HORIZON
     assert any(r["stage"] == "detect" for r in recs)  # learned perception, the default
     # The memory plan (docs/PERFORMANCE.md): the stored-carry GRPO step's peak stays within
     # 8x its recorded rollout plus 256 MiB that does not grow with T x B (3.6x + 0 at the
     # GPU preset's sizes; at these tiny ones the fixed part dominates).
-    from experiments.memory_plan import analyse, recorded_bytes
-
-    per_step = recorded_bytes(trainer)
-    g = cfg.grpo
-    recorded = g.horizon * g.episodes_per_iter * g.group_size * sum(per_step.values())
-    mem = analyse(trainer, "grpo")
-    print(f"grpo peak {mem['peak'] / 2**20:.1f} MiB, recorded {recorded / 2**20:.1f} MiB")
-    assert recorded <= mem["peak"] <= 8 * recorded + 256 * 2**20, (
-        {k: mem[k] for k in ("peak", "temp")}, recorded)
+    # (computed in the script: experiments.memory_plan's analyse and recorded_bytes)
+    mem = summary["memory"]
+    print(f"grpo peak {mem['peak'] / 2**20:.1f} MiB, recorded {mem['recorded'] / 2**20:.1f} MiB")
+    assert mem["recorded"] <= mem["peak"] <= 8 * mem["recorded"] + 256 * 2**20, mem

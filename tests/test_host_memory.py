@@ -58,7 +58,8 @@ for _ in range(10):
     p = libc.malloc(n)
     ctypes.memset(p, 1, n)
     libc.free(p)
-print(os.environ.get("GLIBC_TUNABLES", ""), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+print(os.environ.get("GLIBC_TUNABLES", ""), faults)
 """
 
 
