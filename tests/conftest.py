@@ -78,19 +78,9 @@ def pytest_configure(config):
     second core while the rest of the suite runs, and their tests collect the results —
     the sharded steps (``tests/test_sharding.py``), the tiny sweeps
     (``tests/test_sweep.py``) and the aerialvln smoke pipeline (``tests/test_aerialvln.py``)."""
-    config.addinivalue_line("markers", "collects_background_run: the test waits for a run "
-                            "started when the session starts; it runs last")
     for attr, module, start in _EARLY:
         if _selects(config, module):
             setattr(config, attr, start())
-
-
-def pytest_collection_modifyitems(config, items):
-    """Tests that wait for a run started in pytest_configure go last (in their own order):
-    test_aerialvln.py comes first alphabetically, and its smoke test would otherwise hold
-    the main process idle while the script compiles."""
-    waits = [item for item in items if item.get_closest_marker("collects_background_run")]
-    items[:] = [item for item in items if item not in waits] + waits
 
 
 def pytest_unconfigure(config):

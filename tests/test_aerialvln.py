@@ -112,7 +112,6 @@ def test_entry_point_defaults_to_the_aerialvln_preset(capsys):
     assert "grpo_aerialvln" in out and "(default) 64x64" in out
 
 
-@pytest.mark.collects_background_run
 def test_aerialvln_smoke_runs_the_whole_pipeline(request):
     """clip -> detect -> bc -> grpo -> eval on the aerialvln_smoke preset; the AerialVLN
     protocol in every output; the long-horizon GRPO step compiles once. It runs in

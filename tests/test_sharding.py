@@ -6,13 +6,10 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "tests", "scripts", "sharded_step.py")
 
 
-@pytest.mark.collects_background_run
 def test_sharded_bc_and_grpo_steps_match_single_device(request):
     proc = getattr(request.config, "_sharded_step", None)  # started early by conftest.py
     if proc is None:
