@@ -48,27 +48,34 @@ def start_script(script: str, *args: str, stdout=subprocess.PIPE, stderr=subproc
                             env=env)
 
 
-def start_sweep_runs() -> tuple:
-    """(process, output directory) of tests/scripts/sweep_runs.py, its output in files
-    there (a pipe nobody reads for minutes would fill and stop it)."""
-    out = tempfile.mkdtemp(prefix="s2d_sweep_runs_")
+def start_run_script(script: str) -> tuple:
+    """(process, output directory) of ``python tests/scripts/<script> OUT_DIR CACHE_DIR``,
+    its stdout and stderr in files in OUT_DIR (a pipe nobody reads for minutes would fill
+    and stop it)."""
+    out = tempfile.mkdtemp(prefix=f"s2d_{script.removesuffix('.py')}_")
     log = lambda name: open(os.path.join(out, name), "w")
-    return start_script("sweep_runs.py", out, CACHE_DIR, stdout=log("stdout.txt"),
+    return start_script(script, out, CACHE_DIR, stdout=log("stdout.txt"),
                         stderr=log("stderr.txt")), out
+
+
+def start_sweep_runs() -> tuple:
+    """tests/scripts/sweep_runs.py (:func:`start_run_script`)."""
+    return start_run_script("sweep_runs.py")
 
 
 def start_aerialvln_smoke() -> tuple:
-    """(process, output directory) of tests/scripts/aerialvln_smoke.py, its output in
-    files there."""
-    out = tempfile.mkdtemp(prefix="s2d_aerialvln_smoke_")
-    log = lambda name: open(os.path.join(out, name), "w")
-    return start_script("aerialvln_smoke.py", out, CACHE_DIR, stdout=log("stdout.txt"),
-                        stderr=log("stderr.txt")), out
+    """tests/scripts/aerialvln_smoke.py (:func:`start_run_script`)."""
+    return start_run_script("aerialvln_smoke.py")
+
+
+def start_sharded_step():
+    """tests/scripts/sharded_step.py, its JSON on a pipe (it prints one short line)."""
+    return start_script("sharded_step.py", CACHE_DIR)
 
 
 # Subprocess runs started when the session starts: (config attribute, the test module that
 # reads it, its starter).
-_EARLY = (("_sharded_step", "test_sharding", lambda: start_script("sharded_step.py", CACHE_DIR)),
+_EARLY = (("_sharded_step", "test_sharding", start_sharded_step),
           ("_sweep_runs", "test_sweep", start_sweep_runs),
           ("_aerialvln_smoke", "test_aerialvln", start_aerialvln_smoke))
 

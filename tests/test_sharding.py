@@ -2,21 +2,14 @@
 one-device steps."""
 
 import json
-import os
-import subprocess
-import sys
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "tests", "scripts", "sharded_step.py")
 
 
 def test_sharded_bc_and_grpo_steps_match_single_device(request):
+    from conftest import start_sharded_step
+
     proc = getattr(request.config, "_sharded_step", None)  # started early by conftest.py
     if proc is None:
-        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        proc = subprocess.Popen([sys.executable, SCRIPT, os.environ["S2D_TEST_COMPILE_CACHE"]],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                cwd=ROOT, env=env)
+        proc = start_sharded_step()
     stdout, stderr = proc.communicate(timeout=900)
     assert proc.returncode == 0, stderr[-3000:]
     res = json.loads(stdout.strip().splitlines()[-1])

@@ -18,9 +18,7 @@ that time overlaps with the other modules.
 
 import json
 import os
-import subprocess
 import sys
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +32,6 @@ from s2d_jax.sweep import variants as V
 
 SEEDS = (0, 1)
 EPISODES = 4  # eval.episodes of tests/scripts/sweep_runs.py
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _json(path):
@@ -47,16 +44,11 @@ def runs(request):
     """The output directory of tests/scripts/sweep_runs.py once it has finished (started by
     tests/conftest.py at session start, or here when the session did not select this
     module by name)."""
+    from conftest import start_sweep_runs
+
     started = getattr(request.config, "_sweep_runs", None)
     if started is None:
-        out = tempfile.mkdtemp(prefix="s2d_sweep_runs_")
-        log = lambda name: open(os.path.join(out, name), "w")
-        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        proc = subprocess.Popen(
-            [sys.executable, os.path.join(ROOT, "tests", "scripts", "sweep_runs.py"), out,
-             os.environ["S2D_TEST_COMPILE_CACHE"]], stdout=log("stdout.txt"),
-            stderr=log("stderr.txt"), cwd=ROOT, env=env)
-        request.config._sweep_runs = started = (proc, out)  # conftest's unconfigure cleans up
+        request.config._sweep_runs = started = start_sweep_runs()  # unconfigure cleans up
     proc, out = started
     rc = proc.wait(timeout=1200)
     if rc != 0:
