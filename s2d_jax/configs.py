@@ -405,6 +405,9 @@ class RewardParams:
     delta_h: jnp.ndarray | float = 2.0
     rho_v: jnp.ndarray | float = 0.9
     mu: jnp.ndarray | float = 0.5
+    # Not in the paper: r_col = −λ_col for each blocked move (rl/rewards.py). 0 keeps the
+    # paper's composite exactly; the paper's terms charge nothing for a collision.
+    lam_col: jnp.ndarray | float = 0.0
 
 
 @dataclass(frozen=True)
@@ -642,7 +645,8 @@ class TrainConfig:
 def check_reward_params(p: RewardParams) -> None:
     """Range rules of the reward knobs that hold plain numbers (traced values pass)."""
     rules = {"lam_p": (0.0, math.inf), "lam_g": (0.0, math.inf), "lam_s": (0.0, math.inf),
-             "lam_r": (0.0, math.inf), "lam_c": (0.0, math.inf), "eps_d": (0.0, math.inf),
+             "lam_r": (0.0, math.inf), "lam_c": (0.0, math.inf), "lam_col": (0.0, math.inf),
+             "eps_d": (0.0, math.inf),
              "delta_h": (0.0, math.inf), "mu": (0.0, math.inf), "rho_v": (0.0, 1.0)}
     for name in ("eps_n", "delta_r"):
         v = getattr(p, name)

@@ -106,15 +106,18 @@ EPS_G = 20.0  # the success radius
 
 
 @functools.partial(jax.jit, static_argnames=("window", "semantic"))
-def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute", path_scale=1.0):
-    """Scan composite_reward over a sequence: pos [T+1, 3], emb [T+1, E], dist [T+1]."""
+def _run(pos, emb, dist, stop, txt, params, window, semantic="absolute", path_scale=1.0,
+         blocked=None):
+    """Scan composite_reward over a sequence: pos [T+1, 3], emb [T+1, E], dist [T+1];
+    blocked [T] (None: no move blocked)."""
     rs0 = R.init_reward_state(window, emb.shape[-1], pos[0], emb[0], txt)
+    blocked = jnp.zeros(stop.shape, bool) if blocked is None else blocked
 
     def body(rs, k):
         t = k + 1  # 0-based scan index k -> paper step t = k + 1
         rs, terms = R.composite_reward(rs, t, stop[k], dist[k], dist[k + 1], dist[0],
                                        pos[k + 1], emb[k + 1], txt, params, window, EPS_G,
-                                       semantic, path_scale)
+                                       semantic, path_scale, blocked=blocked[k])
         return rs, (terms, rs.n_dev)
 
     return jax.lax.scan(body, rs0, jnp.arange(pos.shape[0] - 1))
@@ -194,6 +197,7 @@ def test_composite_hand_sequence(hand_sequence):
     # goal: STOP at t = 5 with d = 15 ≤ 20 -> λ_g = 2
     np.testing.assert_allclose(terms["goal"], [0, 0, 0, 0, 2.0], atol=1e-6)
     np.testing.assert_allclose(terms["path"], terms["revisit"] + terms["deviation"], atol=1e-6)
+    np.testing.assert_array_equal(terms["collision"], np.zeros(5))  # no move blocked
     total = terms["progress"] + terms["goal"] + terms["semantic"] + terms["path"]
     np.testing.assert_allclose(terms["total"], total, atol=1e-6)
     # t=5 total: 0.81 + 2 + 0 − (e^{−1} + e^{−0.5}) = 1.82555
@@ -273,6 +277,30 @@ def test_step_reward_binds_the_path_scale():
     assert step_reward(cfg).keywords["path_scale"] == 1.0
     episode = dataclasses.replace(cfg, path_reward="episode")
     assert step_reward(episode).keywords["path_scale"] == pytest.approx(1 / 12)
+
+
+def test_collision_term_charges_each_blocked_move_and_nothing_else():
+    """λ_col = 0.25 (not a paper term, default 0). Start (0, 0, 10) at d = 100; step 1 flies
+    5 m toward the goal (d 95); steps 2 and 3 are blocked moves: the pose and d stay. All
+    views differ (no revisit).
+    progress λ_p (d̄_t − d̄_{t+1}), D = 100: 1 − 0.95 = 0.05, then 0, 0;
+    deviation: 95 ≤ 100.5, 95 ≤ 95.5, 95 ≤ 95.5 -> n stays 0 -> 0;
+    collision −λ_col per blocked move: 0, −0.25, −0.25; total = progress + collision."""
+    pos = np.array([[0, 0, 10], [5, 0, 10], [5, 0, 10], [5, 0, 10]], np.float32)
+    dist = np.array([100, 95, 95, 95], np.float32)
+    blocked = jnp.array([False, True, True])
+    args = (pos, E[[0, 1, 2, 3]], dist, np.zeros(3, bool), jnp.asarray(E[0]))
+    _, (terms, n_dev) = _run(*args, PARAMS.replace(lam_col=0.25), W, blocked=blocked)
+    terms = jax.tree.map(np.asarray, terms)
+    np.testing.assert_allclose(terms["collision"], [0.0, -0.25, -0.25], atol=1e-7)
+    np.testing.assert_allclose(terms["progress"], [0.05, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(n_dev), [0, 0, 0])
+    np.testing.assert_allclose(terms["path"], [0.0, 0.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(terms["total"], [0.05, -0.25, -0.25], atol=1e-6)
+    # The paper's terms alone (λ_col = 0, the default): the blocked moves cost nothing.
+    _, (free, _) = _run(*args, PARAMS, W, blocked=blocked)
+    np.testing.assert_allclose(np.asarray(free["collision"]), [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(free["total"]), [0.05, 0.0, 0.0], atol=1e-6)
 
 
 def test_composite_first_steps_window():

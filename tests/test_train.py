@@ -414,7 +414,7 @@ def test_unfused_loop_rolls_out_what_the_fused_step_does(trainer, grpo_batch, co
         np.testing.assert_allclose(fused.extras[name], v, atol=1e-5, err_msg=name)
     np.testing.assert_allclose(fused.extras["path"],
                                fused.extras["revisit"] + fused.extras["deviation"], atol=1e-6)
-    total = sum(fused.extras[k] for k in ("progress", "goal", "semantic", "path"))
+    total = sum(fused.extras[k] for k in ("progress", "goal", "semantic", "path", "collision"))
     np.testing.assert_allclose(fused.extras["total"], total, atol=1e-5)
 
 
@@ -619,6 +619,26 @@ def test_reward_weights_are_arguments_of_the_compiled_grpo_step(trainer, grpo_ba
                                            rtol=1e-5, atol=1e-6, err_msg=weight)
     assert compiles["jit(grpo_step)"] == 0, "new reward weights compiled the GRPO step again"
     assert trainer.traces["grpo_step"] == 1, "new reward weights retraced the GRPO step"
+
+
+def test_collision_cost_charges_the_envs_blocked_moves(trainer, grpo_batch, fused_collect):
+    """λ_col (not a paper term, default 0) charges each blocked move the env counts: per
+    episode, Σ_t r_col of the rollout's reward terms is −λ_col × the env's own counter of
+    blocked moves (an independent count, kept by the simulator); at λ_col = 0 it is 0."""
+    state = grpo_batch[0]
+    knobs = grpo_knobs(CFG, reward=CFG.reward.replace(lam_col=0.5))
+    for i in range(60, 60 + 40):  # the first key of 60, 61, ... whose batch collides
+        roll = fused_collect(state, jax.random.PRNGKey(i), knobs)
+        counts = np.asarray(batch_env.outcome(roll.final_state).collisions)
+        if counts.sum() > 0:
+            break
+    else:
+        raise AssertionError("no key of 60..99 gives a batch with a blocked move")
+    tr = jax.device_get(roll.transitions)
+    charged = (np.asarray(tr.extras["collision"]) * np.asarray(tr.mask)).sum(axis=0)
+    np.testing.assert_allclose(charged, -0.5 * counts, atol=1e-6)
+    free = jax.device_get(fused_collect(state, jax.random.PRNGKey(i)).transitions)
+    assert not np.asarray(free.extras["collision"]).any()
 
 
 def _update_norms(new_a, new_b, old):

@@ -68,13 +68,15 @@ class StepDistances(NamedTuple):
     d_t: jnp.ndarray  # d(s_t, g)
     d_next: jnp.ndarray  # d(s_{t+1}, g)
     d_start: jnp.ndarray  # d(s_1, g)
+    blocked: jnp.ndarray  # bool, the action was a blocked move (a collision)
 
 
 def step_distances(state, next_state) -> StepDistances:
     """Privileged goal distances of a batched transition (simulator side, as the paper's
-    progress, goal and deviation terms use them)."""
+    progress, goal and deviation terms use them), and whether its move was blocked."""
     return StepDistances(t=state.info.step + 1, d_t=state.info.dist,
-                         d_next=next_state.info.dist, d_start=state.info.d_start)
+                         d_next=next_state.info.dist, d_start=state.info.d_start,
+                         blocked=next_state.info.blocked)
 
 
 class Outcome(NamedTuple):

@@ -128,7 +128,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
             d = batch_env.step_distances(state, next_state)
             rstate_new, terms = step_terms(rstate, d.t, act.action == 0, d.d_t, d.d_next,
                                            d.d_start, next_state.obs.pose_est[:, :3],
-                                           emb_next, txt_emb, rparams)
+                                           emb_next, txt_emb, rparams, blocked=d.blocked)
             live = state.done < 0.5
             rstate_new = batch_env.select_slots(live, rstate_new, rstate)
             return rstate_new, {k: jnp.where(live, v, 0.0) for k, v in terms.items()}
@@ -252,6 +252,7 @@ def make_grpo_step(config: TrainConfig, env_for: Callable, policy, shard: Callab
                     "train/sr": 100.0 * jnp.mean(per["success"]),
                     "train/stop_in_goal": 100.0 * jnp.mean(stop_in_goal.astype(jnp.float32)),
                     "train/episode_len": jnp.mean(live.sum(0)),
+                    "train/collisions": jnp.mean(end.collisions.astype(jnp.float32)),
                     "train/adv_abs": jnp.mean(jnp.abs(adv)),
                     "train/skipped": state.skipped.astype(jnp.float32)})
         return state, out

@@ -47,6 +47,14 @@ about −2.9 of path penalty an episode against +0.25 of progress, so stopping a
 (``TrainConfig.path_reward = "episode"``) divides both penalties by the horizon, so their
 episode sum stays within −(λ_c + λ_r / (e^μ − 1)) for any route length, the bound the
 paper's sentence intends; ``"step"`` (default) is the equation as written.
+
+A collision costs next to nothing under the paper's terms: a blocked move leaves the pose
+where it was, so r_prog is 0 and the deviation counter resets (d unchanged); the first
+blocked move is no revisit either (the step just left is not in the window), and the
+next ones pay only the revisit penalty, which the episode form divides by T. On aerialvln-synth GRPO
+took that free action: episodes grew longer and collisions rose 1.6–3.4× over BC
+(docs/RESULTS.md). ``RewardParams.lam_col`` charges r_col = −λ_col per blocked move; it is
+not one of the paper's terms, and its default 0 keeps the composite exactly the paper's.
 """
 
 from __future__ import annotations
@@ -64,7 +72,8 @@ from s2d_jax.envs.rewards import goal_reward, normalized_distance, progress_rewa
 
 __all__ = ["RewardState", "composite_reward", "deviation_penalty", "deviation_update",
            "goal_reward", "init_reward_state", "normalized_distance", "progress_reward",
-           "revisit_indicator", "revisit_penalty", "semantic_delta_reward", "semantic_reward"]
+           "revisit_indicator", "revisit_penalty", "semantic_delta_reward", "semantic_reward",
+           "collision_penalty"]
 
 _COS_EPS = 1e-8
 
@@ -129,6 +138,11 @@ def semantic_delta_reward(img_emb, txt_emb, cos_prev, lam_s):
     return lam_s * (c - cos_prev), c
 
 
+def collision_penalty(blocked, lam_col):
+    """r_col = −λ_col if the move was blocked, else 0 (not a paper term: module docstring)."""
+    return jnp.where(blocked, -lam_col, 0.0)
+
+
 # ----------------------------------------------------------------------------- composite
 
 
@@ -174,7 +188,7 @@ def init_reward_state(window: int, embed_dim: int, pos0, emb0, txt_emb) -> Rewar
 
 def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_next_est,
                      emb_next, txt_emb, params: RewardParams, window: int, eps_g,
-                     semantic: str = "delta", path_scale: float = 1.0):
+                     semantic: str = "delta", path_scale: float = 1.0, blocked=False):
     """One step of the composite reward (paper Eq. r_t) and the state update.
 
     t [] int: 1-based step of the action just taken; is_stop [] bool; d_t, d_next,
@@ -183,9 +197,10 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
     txt_emb [E] ψ_T(L); eps_g [] the success radius (the paper's ε_g); ``semantic``
     (static) "delta" or "absolute" (module docstring); ``path_scale`` multiplies both
     path-compliance penalties (1: the paper's per-step form; 1/T: the episode form of
-    ``TrainConfig.path_reward``, module docstring). Returns (rstate_next, terms) with
-    scalar terms "progress", "goal", "semantic", "path" (= "revisit" + "deviation") and
-    "total".
+    ``TrainConfig.path_reward``, module docstring); ``blocked`` [] bool the move was
+    blocked (a collision; charged by λ_col, 0 by default). Returns (rstate_next, terms)
+    with scalar terms "progress", "goal", "semantic", "path" (= "revisit" + "deviation"),
+    "collision" and "total".
     """
     w = _check_window(window)
     if semantic not in ("delta", "absolute"):
@@ -225,6 +240,7 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
         sem_prev=cos_next.astype(jnp.float32),
     )
     r_path = r_rev + r_dev
+    r_col = collision_penalty(blocked, p.lam_col)
     terms = {
         "progress": r_prog,
         "goal": r_goal,
@@ -232,7 +248,8 @@ def composite_reward(rstate: RewardState, t, is_stop, d_t, d_next, d_start, pos_
         "path": r_path,
         "revisit": r_rev,
         "deviation": r_dev,
-        "total": r_prog + r_goal + r_sem + r_path,
+        "collision": r_col,
+        "total": r_prog + r_goal + r_sem + r_path + r_col,
     }
     terms = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
     return rstate_next, terms
