@@ -85,13 +85,13 @@ def _toy_episode(start, rows, box_center=(100.0, 0.0, 5.0), r_max=8):
 
 def _fly(env_name, agent, episode, n_env, steps):
     """Unroll ``agent`` on ``n_env`` copies of ``episode`` for ``steps`` env steps:
-    (actions [n, T], positions [n, T+1, 3], actions taken [n], collisions [n])."""
+    (actions [n, T], positions [n, T+1, 3], actions taken [n], collisions [n], the rollout)."""
     env = NavEnv(make_config(env_name, {"camera.width": 8, "camera.height": 8}))
     eps = jax.tree.map(lambda x: jnp.stack([x] * n_env), episode)
     state0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n_env), eps)
     roll = rollout.unroll(env, agent, state0, jax.random.PRNGKey(1), steps)
     return (np.asarray(roll.transitions.action).T, np.asarray(rollout.positions(roll)),
-            np.asarray(roll.num_steps), np.asarray(roll.final_state.info.collisions))
+            np.asarray(roll.num_steps), np.asarray(roll.final_state.info.collisions), roll)
 
 
 @pytest.mark.parametrize("preset, expected", [
@@ -104,7 +104,7 @@ def _fly(env_name, agent, episode, n_env, steps):
 def test_expert_hand_made_route(preset, expected):
     ep = _toy_episode([0.0, 0.0, 4.0, math.pi / 2],
                       [[0, 0, 4], [0, 0, 10], [10, 0, 10], [20, 0, 10]])
-    acts, pos, steps, hits = _fly(f"{preset}-synth", rollout.expert_agent(preset), ep, 1, 16)
+    acts, pos, steps, hits, _ = _fly(f"{preset}-synth", rollout.expert_agent(preset), ep, 1, 16)
     n = len(expected)
     assert acts[0, :n].tolist() == expected
     assert int(steps[0]) == n and int(hits[0]) == 0
@@ -114,14 +114,22 @@ def test_expert_hand_made_route(preset, expected):
 
 def test_env_blocks_moves_into_boxes():
     # Box x in [5, 7] inflated by 1 m -> [4, 8]: forward 3 m reaches x = 3, then 3 -> 6 is
-    # blocked twice (pose stays); 3 steps, 2 collisions. STOP ends the episode at once.
+    # blocked three times (pose stays); 4 steps, 3 collisions, of which 2 follow a blocked
+    # move (steps 3 and 4); it never stops. STOP ends the episode at once: 1 step, stopped.
     ep = _toy_episode([0.0, 0.0, 5.0, 0.0], [[0, 0, 5], [30, 0, 5]], box_center=(6.0, 0.0, 5.0))
     kinds = jnp.asarray([rollout.BASELINE_NAMES.index(n) for n in ("forward", "stop")])
-    _, pos, steps, hits = _fly("openfly-synth", rollout.baseline_agent(kinds, "openfly"), ep, 2,
-                               3)
-    np.testing.assert_allclose(pos[0, :, 0], [0, 3, 3, 3])
-    assert int(hits[0]) == 2 and int(steps[0]) == 3
+    _, pos, steps, hits, roll = _fly("openfly-synth", rollout.baseline_agent(kinds, "openfly"),
+                                     ep, 2, 4)
+    np.testing.assert_allclose(pos[0, :, 0], [0, 3, 3, 3, 3])
+    assert int(hits[0]) == 3 and int(steps[0]) == 4
     assert int(steps[1]) == 1 and np.allclose(pos[1, :, 0], 0)
+    np.testing.assert_array_equal(np.asarray(roll.transitions.blocked).T,
+                                  [[False, True, True, True], [False] * 4])
+    stats = jax.tree.map(np.asarray, rollout.episode_stats(roll))
+    np.testing.assert_array_equal(stats["steps"], [4, 1])
+    np.testing.assert_array_equal(stats["collisions"], [3, 0])
+    np.testing.assert_array_equal(stats["repeat_collisions"], [2, 0])
+    np.testing.assert_array_equal(stats["stopped"], [0, 1])
     rnd = expert.baseline_action_fn("random", "aerialvln")
     acts = jax.vmap(lambda k: rnd(k, 0))(jax.random.split(jax.random.PRNGKey(1), 64))
     assert np.all((np.asarray(acts) >= 0) & (np.asarray(acts) < 8))

@@ -147,6 +147,9 @@ _REPORT = {"ne": ("ne", 1.0), "sr": ("success", 100.0), "osr": ("oracle_success"
            "ndtw": ("ndtw", 100.0), "sdtw": ("sdtw", 100.0),
            # Episode statistics the evaluation adds beside the benchmark metrics.
            "steps": ("steps", 1.0), "collisions": ("collisions", 1.0),
+           # Episodes ended by STOP (the rest ran to the step cap), in percent, and blocked
+           # moves right after a blocked move (rl/rollout.py, episode_stats).
+           "stop_rate": ("stopped", 100.0), "repeat_collisions": ("repeat_collisions", 1.0),
            # An S2D policy's steps with LOC acting / its stagnation test firing, per episode
            # (rl/evaluation.py, loc_activity).
            "loc_steps": ("loc_steps", 1.0), "stagnant_steps": ("stagnant_steps", 1.0)}

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from s2d_jax.configs import EnvConfig, NoiseParams
 from s2d_jax.envs import metrics as env_metrics
-from s2d_jax.rl import batch_env, rollout
+from s2d_jax.rl import rollout
 
 
 def make_score(env_cfg: EnvConfig) -> Callable:
@@ -78,9 +78,7 @@ def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation
         key_reset, key_roll = jax.random.split(key)
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
-        end = batch_env.outcome(roll.final_state)
-        per = dict(score(roll, episodes), steps=roll.num_steps.astype(jnp.float32),
-                   collisions=end.collisions.astype(jnp.float32))
+        per = dict(score(roll, episodes), **rollout.episode_stats(roll))
         per.update(loc_activity(roll.transitions))
         return per, roll
 

@@ -47,6 +47,7 @@ class Transition(NamedTuple):
     mask: jnp.ndarray  # [B] bool, the env was live when the action was taken
     pose: jnp.ndarray  # [B, 4] true pose after the action
     dist: jnp.ndarray  # [B] distance to goal after the action
+    blocked: jnp.ndarray  # [B] bool, the action was a blocked move (a collision)
     extras: dict  # reward terms etc. from ``step_hook``
     aux: dict  # the agent's ``Act.aux``
 
@@ -81,7 +82,7 @@ def make_body(env, agent: Agent, step_hook: Callable | None = None) -> Callable:
         tr = Transition(obs=state.obs, action=act.action, label=act.label, logits=act.logits,
                         mask=state.done < 0.5,
                         pose=next_state.info.pose, dist=next_state.info.dist,
-                        extras=extras, aux=act.aux)
+                        blocked=next_state.info.blocked, extras=extras, aux=act.aux)
         return (agent_carry, hook_carry, next_state), tr
 
     return body
@@ -108,6 +109,19 @@ def unroll(env, agent: Agent, state0, key: jax.Array, num_steps: int,
 def finish(state0, carry, trs) -> Rollout:
     final = carry[2]
     return Rollout(trs, state0.info.pose, final, final.info.step)
+
+
+def episode_stats(rollout: Rollout) -> dict:
+    """How each episode was flown, ``{name: [B] float32}``: "steps" (actions taken),
+    "collisions" (blocked moves, the env's counter), "stopped" (1 if it ended by STOP, 0 if
+    it ran to the horizon) and "repeat_collisions" (blocked moves right after a blocked
+    move: an agent pushing on against the same wall rather than one that grazed it)."""
+    blocked = rollout.transitions.blocked & rollout.transitions.mask         # [T, B]
+    after = jnp.concatenate([jnp.zeros_like(blocked[:1]), blocked[:-1]], axis=0)
+    info = rollout.final_state.info
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return {"steps": f32(rollout.num_steps), "collisions": f32(info.collisions),
+            "stopped": f32(info.stopped), "repeat_collisions": f32(jnp.sum(blocked & after, 0))}
 
 
 def positions(rollout: Rollout) -> jnp.ndarray:

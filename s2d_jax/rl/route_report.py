@@ -24,7 +24,8 @@ from s2d_jax.rl import rollout
 def rollout_metrics(env: NavEnv, agent: rollout.Agent, episodes: Episode, key) -> dict:
     """Per-episode metrics ``{name: [B]}`` of ``agent`` flying ``episodes`` [B] in ``env``
     for ``max_steps`` steps: the protocol's metrics (:func:`metrics.episode_metrics`, nDTW /
-    SDTW under the aerialvln protocol), ``steps`` (actions taken) and ``collisions``."""
+    SDTW under the aerialvln protocol) and how each was flown (:func:`rollout.episode_stats`:
+    ``steps``, ``collisions``, ``stopped``, ``repeat_collisions``)."""
     cfg = env.config
     key_reset, key_roll = jax.random.split(key)
     state0 = jax.vmap(env.reset)(jax.random.split(key_reset, episodes.goal.shape[0]), episodes)
@@ -33,7 +34,7 @@ def rollout_metrics(env: NavEnv, agent: rollout.Agent, episodes: Episode, key) -
     score = lambda p, n, g, *r: metrics.episode_metrics(
         p, n, g, *r, protocol=cfg.protocol, success_radius=cfg.success_radius)
     per = jax.vmap(score)(rollout.positions(roll), roll.num_steps, episodes.goal, *ref)
-    return dict(per, steps=roll.num_steps, collisions=roll.final_state.info.collisions)
+    return dict(per, **rollout.episode_stats(roll))
 
 
 def baseline_metrics(env: NavEnv, episodes: Episode, key) -> dict:
