@@ -3,6 +3,7 @@
 
     python -m experiments.grpo_aerialvln [--preset aerialvln|aerialvln_smoke|...]
         [--run-dir DIR] [--seed N] [--set key=value ...] [--resume] [--stages clip,bc,grpo,eval]
+        [--compile-cache DIR]
 
 The main job's command line (``experiments.grpo_openfly``) with the ``aerialvln`` preset as
 its default: one GPU, 500-step episodes over ~550 m routes with the harder tasks on, BC on

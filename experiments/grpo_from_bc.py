@@ -2,7 +2,7 @@
 BC policy and the frozen image–text encoder shared.
 
     python -m experiments.grpo_from_bc RUN_DIR --variant NAME:KEY=VALUE[,KEY=VALUE...] ...
-        [--json OUT] [--splits val_seen,val_unseen,test] [--episodes N]
+        [--json OUT] [--splits val_seen,val_unseen,test] [--episodes N] [--compile-cache DIR]
 
 Each variant takes the run's ``config.json`` with its overrides (any ``--set`` key of the
 main job), restores the run's ``ckpt/clip`` and ``ckpt/bc``, runs the GRPO stage with the
@@ -45,6 +45,9 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--splits", default="val_seen,val_unseen,test")
     p.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache (the main job's --compile-cache: "
+                        "the programs that run compiled load from it)")
     args = p.parse_args(argv)
     try:
         from s2d_jax.configs import apply_overrides, from_dict
@@ -62,6 +65,10 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.compile_cache:
+        from s2d_jax.compile_options import use_compile_cache
+
+        use_compile_cache(args.compile_cache)
     from s2d_jax.rl.train import make_train, static_config
 
     out, trainers = {}, {}

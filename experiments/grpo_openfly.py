@@ -2,6 +2,7 @@
 
     python -m experiments.grpo_openfly [--preset quick|full] [--run-dir DIR] [--seed N]
         [--set key=value ...] [--resume] [--stages clip,detect,bc,grpo,eval]
+        [--compile-cache DIR]
 
 With no options it runs the ``quick`` preset (sized for 10 minutes on a 2-core CPU).
 """
@@ -87,6 +88,10 @@ def parse_args(argv=None, default_preset: str = "quick",
                    help="compile the BC and GRPO steps and the evaluation rollouts in a "
                         "background thread while the earlier stages run (default: on, on a "
                         "CPU too, where XLA leaves part of the second core idle)")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache: a --resume, or a later process on "
+                        "the same programs (experiments.grpo_from_bc), loads what this run "
+                        "compiled (default: none)")
     p.add_argument("--overlap", default="auto", choices=("auto", "on", "off"),
                    help="train the image-text encoder beside the detector, and compile in "
                         "several background threads (default auto: on a host of 8 or more "
@@ -126,6 +131,10 @@ def main(argv=None, **parser_kwargs) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     run_dir = args.run_dir or os.path.join("runs", f"{args.preset}-seed{config.seed}")
+    if args.compile_cache:
+        from s2d_jax.compile_options import use_compile_cache
+
+        use_compile_cache(args.compile_cache)
     from s2d_jax.experiment import run
 
     t0 = time.time()

@@ -138,7 +138,7 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.compile_cache:
-        from s2d_jax.sweep.runner import use_compile_cache
+        from s2d_jax.compile_options import use_compile_cache
 
         use_compile_cache(args.compile_cache)
     run_dir = args.run_dir or default_run_dir(args.kind, args.preset, args.source, args.variant)

@@ -1,4 +1,5 @@
-"""XLA's CPU back end at LLVM optimisation level 1, set before JAX starts its backend.
+"""How this process compiles: XLA's CPU back end at LLVM optimisation level 1 (set before
+JAX starts its backend), and, on request, a persistent compilation cache.
 
 The programs here are loops of small kernels (a scan over 40 time steps of a policy at
 batch 8, env steps, renders), whose machine code LLVM's heavier passes hardly speed up,
@@ -75,3 +76,18 @@ def use_cpu_level() -> bool:
                                "call it before the first JAX computation")
     os.environ["XLA_FLAGS"] = flags
     return True
+
+
+def use_compile_cache(path: str, min_compile_s: float = 0.5) -> None:
+    """Persistent XLA compilation cache in ``path`` (the ``--compile-cache`` option of the
+    main job, ``experiments.grpo_from_bc`` and the sweeps): a process that compiles a
+    program an earlier one compiled loads it instead, so a ``--resume`` after a lost machine,
+    a later ``grpo_from_bc`` on the run's checkpoints, or a ``--workers`` sweep job skips
+    those compiles. Programs that take under ``min_compile_s`` to compile are not stored."""
+    if not path:
+        raise ValueError("--compile-cache expects a directory")
+    os.makedirs(path, exist_ok=True)
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)

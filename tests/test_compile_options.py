@@ -70,3 +70,77 @@ def test_a_process_with_the_flag_computes_the_same():
     assert on[0] == "True" and on[1] == [FLAG]
     assert off[0] == "False" and off[1] == []
     assert on[2] == pytest.approx(off[2], abs=1e-5)
+
+
+_CACHE_CHILD = """
+import sys
+from s2d_jax.compile_options import use_compile_cache
+use_compile_cache(sys.argv[1], min_compile_s=0.0)
+import jax, jax.numpy as jnp
+from jax._src import monitoring
+hits = []
+monitoring.register_event_listener(lambda name, **kw: hits.append(name))
+print(float(jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)(jnp.float32(0.5))))
+print(sum("cache_hits" in h for h in hits))
+"""
+
+
+def test_the_compile_cache_stores_a_program_that_a_second_process_loads(tmp_path):
+    """use_compile_cache (the --compile-cache of the main job, grpo_from_bc and the
+    sweeps): the first process writes its program into the directory, a second process
+    with the same program loads it from there (JAX's cache-hit event) and computes the
+    same value, sin(0.5)·3 + 1 = 2.438277."""
+    cache = str(tmp_path / "xla")
+
+    def run():
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        return subprocess.run([sys.executable, "-c", _CACHE_CHILD, cache], env=env,
+                              capture_output=True, text=True, timeout=300,
+                              check=True).stdout.split()
+
+    first = run()
+    assert os.listdir(cache), "the first process stored nothing"
+    second = run()
+    assert float(first[0]) == pytest.approx(2.438277, abs=1e-5) == float(second[0])
+    assert int(first[1]) == 0 and int(second[1]) >= 1, (first, second)
+
+
+def test_the_entry_points_pass_compile_cache_on(monkeypatch, tmp_path):
+    """--compile-cache DIR of the main job and of grpo_from_bc reaches use_compile_cache
+    before any work starts; without it nothing is set."""
+    from experiments import grpo_from_bc, grpo_openfly
+    from s2d_jax import experiment
+
+    seen, ran = [], []
+    monkeypatch.setattr(co, "use_compile_cache", seen.append)
+    monkeypatch.setattr(experiment, "run", lambda *a, **k: ran.append(a[1]) or {})
+    run_dir = str(tmp_path / "run")
+    assert grpo_openfly.main(["--preset", "smoke", "--run-dir", run_dir,
+                              "--compile-cache", str(tmp_path / "c1")]) == 0
+    assert seen == [str(tmp_path / "c1")] and ran == [run_dir]
+    assert grpo_openfly.main(["--preset", "smoke", "--run-dir", run_dir]) == 0
+    assert seen == [str(tmp_path / "c1")] and len(ran) == 2
+    # grpo_from_bc: a directory without config.json stops at its check, before the option
+    # touches anything; with one, the cache is set before the trainer is built.
+    assert grpo_from_bc.main([run_dir, "--variant", "a", "--compile-cache",
+                              str(tmp_path / "c2")]) == 2
+    assert seen == [str(tmp_path / "c1")]
+    import json
+
+    from s2d_jax.configs import preset, to_dict
+    from s2d_jax.rl import train
+
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(to_dict(preset("smoke")), f)
+
+    class Built(Exception):
+        pass
+
+    def make_train(cfg):
+        raise Built
+
+    monkeypatch.setattr(train, "make_train", make_train)
+    with pytest.raises(Built):
+        grpo_from_bc.main([run_dir, "--variant", "a", "--compile-cache", str(tmp_path / "c2")])
+    assert seen == [str(tmp_path / "c1"), str(tmp_path / "c2")]

@@ -507,13 +507,6 @@ def _log_says_oom(log: str, start: int) -> bool:
         return b"RESOURCE_EXHAUSTED" in f.read()
 
 
-def use_compile_cache(path: str) -> None:
-    """Persistent XLA compilation cache in ``path`` (``--compile-cache``: a resumed sweep,
-    or a ``--workers`` job compiling a program another process compiled, loads it)."""
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def summary_line(rec: dict, split: str) -> str:
     """``name: split SR mean ± std over seeds [...] (stage walls)`` of a variant record."""
     sr = [rec["eval"][str(x)][split]["sr"] for x in rec["seeds"]]
@@ -579,4 +572,4 @@ def run_sweep(sweep: Sweep, base: TrainConfig, run_dir: str, seeds=(0, 1, 2),
 
 
 __all__ = ["run_sweep", "Runner", "fingerprints", "variant_config", "perception_record",
-           "summary_line", "use_compile_cache"]
+           "summary_line"]

@@ -39,8 +39,9 @@ def main(argv=None) -> int:
                    help="train this frozen encoder into RUN_DIR (ROWS is empty) and exit")
     args = p.parse_args(argv)
 
+    from s2d_jax.compile_options import use_compile_cache
     from s2d_jax.configs import from_dict
-    from s2d_jax.sweep.runner import Runner, use_compile_cache
+    from s2d_jax.sweep.runner import Runner
     from s2d_jax.sweep.variants import SWEEPS
 
     if args.compile_cache:
