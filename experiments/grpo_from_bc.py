@@ -46,8 +46,9 @@ def main(argv=None) -> int:
     p.add_argument("--splits", default="val_seen,val_unseen,test")
     p.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent XLA compilation cache (the main job's --compile-cache: "
-                        "the programs that run compiled load from it)")
+                   help="persistent XLA compilation cache, as the main job's option (its "
+                        "GRPO step is not the main job's program and is compiled anew: "
+                        "docs/PERFORMANCE.md)")
     args = p.parse_args(argv)
     try:
         from s2d_jax.configs import apply_overrides, from_dict

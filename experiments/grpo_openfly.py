@@ -89,9 +89,8 @@ def parse_args(argv=None, default_preset: str = "quick",
                         "background thread while the earlier stages run (default: on, on a "
                         "CPU too, where XLA leaves part of the second core idle)")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent XLA compilation cache: a --resume, or a later process on "
-                        "the same programs (experiments.grpo_from_bc), loads what this run "
-                        "compiled (default: none)")
+                   help="persistent XLA compilation cache: a --resume, or another run of "
+                        "the same configuration, loads what this run compiled (default: none)")
     p.add_argument("--overlap", default="auto", choices=("auto", "on", "off"),
                    help="train the image-text encoder beside the detector, and compile in "
                         "several background threads (default auto: on a host of 8 or more "

@@ -82,8 +82,10 @@ def use_compile_cache(path: str, min_compile_s: float = 0.5) -> None:
     """Persistent XLA compilation cache in ``path`` (the ``--compile-cache`` option of the
     main job, ``experiments.grpo_from_bc`` and the sweeps): a process that compiles a
     program an earlier one compiled loads it instead, so a ``--resume`` after a lost machine,
-    a later ``grpo_from_bc`` on the run's checkpoints, or a ``--workers`` sweep job skips
-    those compiles. Programs that take under ``min_compile_s`` to compile are not stored."""
+    a repeated run of the same configuration, or a ``--workers`` sweep job skips those
+    compiles (``grpo_from_bc``'s GRPO step is not the main job's program: it compiles its
+    own, docs/PERFORMANCE.md). Programs that take under ``min_compile_s`` to compile are
+    not stored."""
     if not path:
         raise ValueError("--compile-cache expects a directory")
     os.makedirs(path, exist_ok=True)

@@ -23,10 +23,11 @@ os.environ.setdefault("S2D_CPU_OPT_LEVEL", "0")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from s2d_jax.compile_options import use_compile_cache  # noqa: E402
+
 CACHE_DIR = os.environ.setdefault(
     "S2D_TEST_COMPILE_CACHE", os.path.join(tempfile.gettempdir(), "s2d_jax_test_xla_cache"))
-jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+use_compile_cache(CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 

@@ -20,10 +20,11 @@ sys.path.insert(0, ROOT)
 
 import jax  # noqa: E402
 
+from s2d_jax.compile_options import use_compile_cache  # noqa: E402
+
 
 def main(out: str, cache: str) -> None:
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    use_compile_cache(cache)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     from experiments.memory_plan import analyse, recorded_bytes
     from s2d_jax.configs import preset

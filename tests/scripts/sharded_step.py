@@ -12,10 +12,9 @@ import sys
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 os.environ["JAX_PLATFORMS"] = "cpu"
 if len(sys.argv) > 1:
-    import jax
+    from s2d_jax.compile_options import use_compile_cache
 
-    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    use_compile_cache(sys.argv[1])
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

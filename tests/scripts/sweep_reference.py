@@ -26,8 +26,9 @@ import numpy as np
 
 
 def main(run_dir: str, out: str, cache: str) -> None:
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    from s2d_jax.compile_options import use_compile_cache
+
+    use_compile_cache(cache)
     from s2d_jax.configs import from_dict
     from s2d_jax.envs import splits
     from s2d_jax.envs.metrics import summarize
