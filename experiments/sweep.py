@@ -32,7 +32,7 @@ import os
 import sys
 import time
 
-KINDS = ("ladder", "loo", "reward", "robust")
+KINDS = ("ladder", "loo", "ablation", "reward", "robust")
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -257,7 +257,17 @@ def test_sweep_definitions():
     # independent jobs (--workers): a BC row with the GRPO rows that start from it
     assert ladder.jobs() == (("baseline",), ("semantic",), ("dta",), ("sparse",),
                              ("loc", "full"))
-    assert loo.jobs() == (("full",), ("no_dta",), ("no_loc",), ("mean_history",))
+    assert loo.jobs() == (("full_bc", "full"), ("no_dta_bc", "no_dta"),
+                          ("no_loc_bc", "no_loc"), ("mean_history_bc", "mean_history"))
+    # the ablation run: the ladder, then the loo rows that are not ladder rows; "- LOC"
+    # fine-tunes the ladder's "+ sparse grounding" BC (the full model without LOC)
+    abl = V.SWEEPS["ablation"]
+    assert [v.name for v in abl.variants] == [v.name for v in ladder.variants] + [
+        "no_dta_bc", "no_dta", "no_loc", "mean_history_bc", "mean_history"]
+    assert abl.variant("no_loc").bc_from == "sparse"
+    assert abl.jobs() == (("baseline",), ("semantic",), ("dta",), ("sparse", "no_loc"),
+                          ("loc", "full"), ("no_dta_bc", "no_dta"),
+                          ("mean_history_bc", "mean_history"))
     assert V.SWEEPS["reward"].jobs() == (("bc", "basic", "semantic", "progress", "path",
                                           "composite"),)
     # same computation, same fingerprint: the ladder's rows are the other sweeps' rows
@@ -265,9 +275,15 @@ def test_sweep_definitions():
     from s2d_jax.sweep.runner import fingerprints
 
     base = preset("smoke")
-    fl, fo, fr = (fingerprints(V.SWEEPS[k], base, SEEDS) for k in ("ladder", "loo", "reward"))
-    assert fl["loc"] == fr["bc"] and fl["full"] == fo["full"] == fr["composite"]
-    assert len(set(fl.values())) == len(fl)
+    fl, fo, fr, fa = (fingerprints(V.SWEEPS[k], base, SEEDS)
+                      for k in ("ladder", "loo", "reward", "ablation"))
+    assert fl["loc"] == fr["bc"] == fo["full_bc"]
+    assert fl["full"] == fo["full"] == fr["composite"]
+    assert fl["sparse"] == fo["no_loc_bc"]  # the full model without LOC, BC only
+    assert {n: fa[n] for n in fl} == fl and {n: fa[n] for n in fo if n in fa} == {
+        n: fo[n] for n in fo if n in fa}
+    assert fa["no_loc"] == fo["no_loc"]  # the same GRPO from the same BC, by another name
+    assert len(set(fl.values())) == len(fl) and len(set(fa.values())) == len(fa)
 
 
 def test_a_bc_row_is_the_same_computation_whatever_grpo_is_set_to(tmp_path):

@@ -127,17 +127,40 @@ LADDER = Sweep("ladder", "Cumulative ablation (paper Table 4)", (
         "+ LOC row's BC policy (the full model) with GRPO. Rows without DTA aggregate the "
         "mean of the history (ModelConfig.history_agg='mean').")
 
+# Leave-one-out: every row is BC then GRPO at the same budget, each BC policy a row of its
+# own (its SR beside its GRPO row's), so that rows which are the ladder's computations
+# ("full_bc" is the ladder's "loc", "no_loc_bc" its "sparse", "full" its "full") are
+# shared by fingerprint: `--reuse` copies them, and the `ablation` sweep trains them once.
+_NO_DTA = (("dta", False), ("history_agg", "none"))
+_LOO_NOTE = ("Every row is BC then GRPO at the same budget; each BC policy is reported "
+             "beside its GRPO row. 'Full - DTA' keeps the sparse grounding branch (its key "
+             "frames still ranked by the relevance weights) and drops the weighted history "
+             "term; 'DTA -> mean' replaces the relevance weights by the uniform mean.")
 LOO = Sweep("loo", "Leave-one-out and history alternatives (paper Section 4)", (
-    Variant("full", "Full (BC + GRPO)", FULL, grpo=True, paper=_paper(sr=61.38)),
-    Variant("no_dta", "Full - DTA (no history aggregation)",
-            (("dta", False), ("history_agg", "none")), grpo=True, paper=_paper(sr=46.74)),
-    Variant("no_loc", "Full - LOC", (("loc", False),), grpo=True, paper=_paper(sr=50.90)),
-    Variant("mean_history", "DTA -> mean of history", (("dta", False),), grpo=True,
-            paper=_paper(sr=55.43)),
-), note="Every row is BC then GRPO at the same budget. 'Full - DTA' keeps the sparse "
-        "grounding branch (its key frames still ranked by the relevance weights) and drops "
-        "the weighted history term; 'DTA -> mean' replaces the relevance weights by the "
-        "uniform mean.")
+    Variant("full_bc", "Full, BC only", FULL),
+    Variant("full", "Full (BC + GRPO)", FULL, bc=False, grpo=True, bc_from="full_bc",
+            paper=_paper(sr=61.38)),
+    Variant("no_dta_bc", "Full - DTA, BC only", _NO_DTA),
+    Variant("no_dta", "Full - DTA (no history aggregation)", _NO_DTA, bc=False, grpo=True,
+            bc_from="no_dta_bc", paper=_paper(sr=46.74)),
+    Variant("no_loc_bc", "Full - LOC, BC only", (("loc", False),)),
+    Variant("no_loc", "Full - LOC", (("loc", False),), bc=False, grpo=True,
+            bc_from="no_loc_bc", paper=_paper(sr=50.90)),
+    Variant("mean_history_bc", "DTA -> mean of history, BC only", (("dta", False),)),
+    Variant("mean_history", "DTA -> mean of history", (("dta", False),), bc=False, grpo=True,
+            bc_from="mean_history_bc", paper=_paper(sr=55.43)),
+), note=_LOO_NOTE)
+
+# The ladder and the leave-one-out rows as one run: the loo rows that are ladder rows
+# (the full model's BC and GRPO, the BC of full - LOC, which is "+ sparse grounding") are
+# trained once, so the run is 7 BC rows and 4 GRPO rows, scheduled together by --workers.
+_LADDER_ROWS = {"full_bc": "loc", "no_loc_bc": "sparse", "full": "full"}
+ABLATION = Sweep("ablation", "Cumulative ablation (paper Table 4) and leave-one-out", (
+    LADDER.variants + tuple(
+        Variant(v.name, v.label, v.switches, v.bc, v.grpo,
+                _LADDER_ROWS.get(v.bc_from, v.bc_from), v.reward, v.paper)
+        for v in LOO.variants if v.name not in _LADDER_ROWS)
+), note=LADDER.note + " " + _LOO_NOTE)
 
 # Reward ablation: every GRPO variant starts from the one BC policy of variant "bc" and
 # trains side by side with the others in one compiled program (the weights are traced).
@@ -168,7 +191,7 @@ REWARD = Sweep("reward", "Reward ablation (paper Section 4)", (
         "here and is not run twice. Path compliance is the revisit and deviation penalties "
         "together (lam_r, lam_c).")
 
-SWEEPS = {s.kind: s for s in (LADDER, LOO, REWARD)}
+SWEEPS = {s.kind: s for s in (LADDER, LOO, ABLATION, REWARD)}
 
 
 # ----------------------------------------------------------------------------- robustness
