@@ -1,14 +1,15 @@
 """The paper's experiments as one-command sweeps, seeds vmapped inside one program a variant.
 
-    python -m experiments.sweep ladder|loo|reward --preset P [--seeds 3] [--run-dir DIR]
+    python -m experiments.sweep ladder|loo|ablation|reward --preset P [--seeds 3] [--run-dir DIR]
         [--resume] [--reuse DIR ...] [--rows a,b] [--chunk K] [--workers N]
         [--stop-after SECONDS] [--set key=value ...]
     python -m experiments.sweep robust --source RUN_DIR [--variant full] [--run-dir DIR]
         [--resume]   (the source's own configuration and seeds: no --preset, --seeds, --set)
 
 ladder: Baseline -> + semantic enhancement -> + DTA -> + sparse grounding -> + LOC (BC)
--> + GRPO (Table 4). loo: full, full - DTA, full - LOC, DTA -> mean of history (BC +
-GRPO each). reward: one BC policy, then basic GRPO (goal/stop only), + semantic, +
+-> + GRPO (Table 4). loo: full, full - DTA, full - LOC, DTA -> mean of history (BC, then
+GRPO from it, each reported). ablation: the ladder and the loo rows in one run, the loo rows
+that are ladder rows trained once (7 BC and 4 GRPO rows). reward: one BC policy, then basic GRPO (goal/stop only), + semantic, +
 progress, + path compliance and the full composite, all in one compiled GRPO program.
 robust: a trained run (a sweep run directory, or a main-job run directory) under image
 noise, pose drift and detector miss / label noise, every level in one compiled evaluation.
@@ -22,7 +23,7 @@ runs/sweep-robust-<source directory's name>[-<variant>]): sweep.json, sweep.md,
 plots/sr_bars.png or plots/noise.png, variants/<name>.json (one a finished variant: --resume
 skips it) with its parameters beside it. --reuse DIR copies finished variants of another
 sweep's run directory that are the same computation (the ladder's "+ LOC" and "full" rows
-are the reward sweep's "bc" and the leave-one-out sweep's "full").
+are the reward sweep's "bc" and the leave-one-out sweep's "full_bc" and "full").
 """
 
 from __future__ import annotations
