@@ -102,7 +102,7 @@ def main(argv=None) -> int:
         out = jax.device_get(progs.evaluate(params, episodes, keys, det))
         per.append({k: np.asarray(out[k]) for k in (
             "success", "oracle_success", "steps", "ne", "loc_steps", "stagnant_steps",
-            "longest_block_run", "deadlocked")})
+            "loc_still_steps", "longest_block_run", "deadlocked")})
         record_sr.append([rec["eval"][str(s)].get(args.split, {}).get("sr") for s in seeds])
     res = D.compare(per[0], per[1], D.episode_features(episodes), base.env.max_steps)
     for c in res["changed"]:

@@ -81,8 +81,11 @@ def test_loc_summary_by_hand():
          "loc_steps": np.array([[0, 2], [0, 0]], float),
          "success": np.array([[1, 0], [1, 1]], float)}
     assert D.loc_summary(m) == {"stagnant_episodes": 50.0, "loc_episodes": 25.0,
-                                 "stagnant_steps": 1.0, "loc_steps": 0.5, "sr_loc": 0.0,
-                                 "sr_no_loc": 100.0}
+                                 "stagnant_steps": 1.0, "loc_steps": 0.5,
+                                 "loc_still_steps": None, "sr_loc": 0.0, "sr_no_loc": 100.0}
+    # of s0e1's 2 LOC steps, 1 came after Δ actions standing still: 1 / 4 episodes = 0.25
+    still = dict(m, loc_still_steps=np.array([[0, 1], [0, 0]], float))
+    assert D.loc_summary(still)["loc_still_steps"] == 0.25
     # rows with the counts get a LOC section; rows without (scripted agents) get none
     a, b = _rows()
     z = np.zeros((2, 4))
@@ -91,7 +94,7 @@ def test_loc_summary_by_hand():
     assert res["loc"]["a"]["loc_episodes"] == 0.0 and res["loc"]["a"]["sr_loc"] is None
     assert res["loc"]["b"]["stagnant_episodes"] == 100.0 and res["loc"]["b"]["sr_no_loc"] == 62.5
     md = D.markdown(res, "a", "b", "val_unseen")
-    assert "## LOC activity" in md and "| b | 100 | 0 | 1 | 0 | – | 62.5 |" in md
+    assert "## LOC activity" in md and "| b | 100 | 0 | 1 | 0 | – | – | 62.5 |" in md
     assert D.compare(a, b, {}, 10)["loc"] == {}
     assert "LOC activity" not in D.markdown(D.compare(a, b, {}, 10), "a", "b", "val_unseen")
 

@@ -148,3 +148,36 @@ def test_the_experts_own_flight_rarely_trips_stagnation(name, window):
         eps, jax.random.PRNGKey(1)))
     assert np.all(per["success"] > 0.5)  # the expert's flights: every one reaches its goal
     assert float(np.mean(per["stagnant_steps"])) < 0.5, per["stagnant_steps"]
+
+
+def test_evaluation_counts_loc_steps_standing_still_by_hand():
+    """rl/evaluation.loc_activity on a hand-made rollout, Δ = 2 (T 6, B 2).
+
+    Episode 0 starts at (0, 0); the poses after each action are (3,0) (3,0) (3,0) (3,0)
+    (6,0) (6,0): actions 0 and 4 move it 3 m, the others (turns, a climb) do not.
+    LOC acts at t = 2..5. The Δ actions before t are t-2, t-1: at t=2 actions 0, 1 (one
+    move), t=3 actions 1, 2 (none), t=4 actions 2, 3 (none), t=5 actions 3, 4 (one move)
+    -> 4 LOC steps, 2 of them standing still. I_loc is also set at t = 1 -> 5 stagnant.
+    Episode 1 starts at (10, 10) and is live for 3 actions; a 0.4 m drift at action 1 is
+    below STILL_EPS (0.5 m), so at t=2 (actions 0, 1) it stood still. LOC acts at t = 2, 3,
+    4, but t = 3 and 4 are after the episode ended -> 1 LOC step, 1 standing still."""
+    from s2d_jax.rl import evaluation as E
+    from s2d_jax.rl.rollout import Rollout, Transition
+
+    x0 = [3, 3, 3, 3, 6, 6]
+    x1 = [10, 10.4, 10.4, 10.4, 10.4, 10.4]
+    pose = np.zeros((6, 2, 4), np.float32)
+    pose[:, 0, 0], pose[:, 1, 0], pose[:, 1, 1] = x0, x1, 10.0
+    active = np.array([[0, 0], [0, 0], [1, 1], [1, 1], [1, 1], [1, 0]], bool)
+    stagnant = active.copy()
+    stagnant[1, 0] = True
+    mask = np.array([[1, 1], [1, 1], [1, 1], [1, 0], [1, 0], [1, 0]], bool)
+    tr = Transition(obs=None, action=None, label=None, logits=None, mask=jnp.asarray(mask),
+                    pose=jnp.asarray(pose), dist=None, blocked=None, extras={},
+                    aux={"loc_active": jnp.asarray(active),
+                         "loc_stagnant": jnp.asarray(stagnant)})
+    start = jnp.array([[0.0, 0, 5, 0], [10, 10, 5, 0]])
+    out = jax.device_get(E.loc_activity(Rollout(tr, start, None, None), window=2))
+    np.testing.assert_array_equal(out["loc_steps"], [4, 1])
+    np.testing.assert_array_equal(out["stagnant_steps"], [5, 1])
+    np.testing.assert_array_equal(out["loc_still_steps"], [2, 1])

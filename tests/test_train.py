@@ -97,19 +97,32 @@ def test_evaluation_counts_the_steps_loc_acted(trainer, bc_run, val_unseen):
                                                         jax.random.PRNGKey(3), state.perception))
     tr = roll.transitions
     t_max, b = np.asarray(tr.mask).shape
+    delta = CFG.model.stagnation_window
     for i in range(b):
-        stag = act = 0
+        stag = act = still = 0
+        # poses[s] is the pose before action s (the start pose before action 0)
+        poses = [np.asarray(roll.start_pose[i])] + [np.asarray(tr.pose[t, i])
+                                                   for t in range(t_max)]
+        moved = [bool(tr.mask[s, i]) and
+                 float(np.hypot(*(poses[s + 1][:2] - poses[s][:2]))) >= 0.5
+                 for s in range(t_max)]
         for t in range(t_max):
             if tr.mask[t, i]:  # the env was live: an action the episode took
                 stag += bool(tr.aux["loc_stagnant"][t, i])
                 act += bool(tr.aux["loc_active"][t, i])
-        assert (per["stagnant_steps"][i], per["loc_steps"][i]) == (stag, act), i
+                # LOC acted after Δ actions (t-Δ .. t-1) none of which moved the UAV
+                # 0.5 m or more horizontally
+                still += bool(tr.aux["loc_active"][t, i]) and not any(
+                    moved[max(0, t - delta):t])
+        assert (per["stagnant_steps"][i], per["loc_steps"][i],
+                per["loc_still_steps"][i]) == (stag, act, still), i
         # LOC acts only when stagnant; stagnation needs Δ steps of the episode first
         assert act <= stag <= max(0, per["steps"][i] - CFG.model.stagnation_window), i
     assert trainer.traces["evaluate_rollout"] == 1
     base = jax.device_get(trainer.evaluate_baselines(eps, jax.random.PRNGKey(3)))
     assert "loc_steps" not in base["random"]
-    print("stagnant steps per episode:", per["stagnant_steps"], "LOC:", per["loc_steps"])
+    print("stagnant steps per episode:", per["stagnant_steps"], "LOC:", per["loc_steps"],
+          "LOC standing still:", per["loc_still_steps"])
 
 
 def test_final_evaluation_in_blocks_equals_one_call(trainer, bc_run, val_unseen):

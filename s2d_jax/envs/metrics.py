@@ -156,7 +156,10 @@ _REPORT = {"ne": ("ne", 1.0), "sr": ("success", 100.0), "osr": ("oracle_success"
            "deadlock_rate": ("deadlocked", 100.0),
            # An S2D policy's steps with LOC acting / its stagnation test firing, per episode
            # (rl/evaluation.py, loc_activity).
-           "loc_steps": ("loc_steps", 1.0), "stagnant_steps": ("stagnant_steps", 1.0)}
+           "loc_steps": ("loc_steps", 1.0), "stagnant_steps": ("stagnant_steps", 1.0),
+           # ... and its LOC steps after Δ actions without a horizontal move (turning in
+           # place, climbing, pushing against a wall)
+           "loc_still_steps": ("loc_still_steps", 1.0)}
 
 
 def aggregate(metrics_batch: dict, mask: jnp.ndarray | None = None) -> dict:

@@ -46,19 +46,40 @@ class Evaluation(NamedTuple):
     evaluate_oracle: Callable
 
 
-def loc_activity(tr: rollout.Transition) -> dict:
+# A horizontal displacement below this (m) is no move: turns in place, vertical moves and
+# blocked moves (the smallest translation primitive is 3 m on openfly, 5 m on aerialvln).
+STILL_EPS = 0.5
+
+
+def loc_activity(roll: rollout.Rollout, window: int) -> dict:
     """Per episode [B], for an S2D policy's rollout (scripted agents: ``{}``): the live steps
     at which LOC's stagnation test I_loc fired ("stagnant_steps": no node explored in the
     last Δ steps, Eq. loc_score) and those at which LOC acted ("loc_steps": stagnant with a
     reachable frontier, e_loc ≠ 0; always 0 with ``model.loc`` off, where I_loc still says
     how often it would have fired). Whether LOC can matter on a benchmark is whether its
-    agents stagnate (docs/RESULTS.md, "The cumulative ladder on one H100")."""
+    agents stagnate (docs/RESULTS.md, "The cumulative ladder on one H100").
+
+    "loc_still_steps": the LOC steps at which none of the ``window`` (Δ) actions before it
+    moved the UAV horizontally by ``STILL_EPS`` or more: the stagnation of standing still
+    (turning around in place, climbing, pushing against a wall), not of flying back over
+    explored ground, the loop LOC's frontier cue exists for. On openfly-synth six 30° turns
+    (a turn-around) trip Δ = 6 (docs/RESULTS.md, "The ablation at the `sweep` preset")."""
+    tr = roll.transitions
     if "loc_active" not in tr.aux:
         return {}
     live = tr.mask                                                       # [T, B]
     count = lambda x: jnp.sum(live & x.astype(bool), axis=0).astype(jnp.float32)
+    # moved[s]: action s displaced the UAV horizontally (pose after s against before s).
+    before = jnp.concatenate([roll.start_pose[None, :, :2], tr.pose[:-1, :, :2]], axis=0)
+    moved = (jnp.linalg.norm(tr.pose[..., :2] - before, axis=-1) >= STILL_EPS) & live
+    # moves among actions t-Δ .. t-1 = C[t-1] - C[t-Δ-1] with C the running count.
+    c = jnp.cumsum(moved.astype(jnp.int32), axis=0)
+    c = jnp.concatenate([jnp.zeros((window + 1,) + c.shape[1:], c.dtype), c], axis=0)
+    t = tr.mask.shape[0]
+    recent = c[window:window + t] - c[:t]                                # [T, B]
     return {"loc_steps": count(tr.aux["loc_active"]),
-            "stagnant_steps": count(tr.aux["loc_stagnant"])}
+            "stagnant_steps": count(tr.aux["loc_stagnant"]),
+            "loc_still_steps": count(tr.aux["loc_active"] & (recent == 0))}
 
 
 def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation:
@@ -70,6 +91,7 @@ def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation
     baselines read no proposals: they run in the plain env."""
     score = make_score(env_cfg)
     horizon = env_cfg.max_steps
+    window = policy.model_cfg.stagnation_window  # Δ of LOC's stagnation test
 
     def rollout_agent(agent, episodes, key, noise: NoiseParams | None = None,
                       perception=None, plain: bool = False):
@@ -79,7 +101,7 @@ def make_evaluation(env_for: Callable, policy, env_cfg: EnvConfig) -> Evaluation
         state0 = reset_batch(key_reset, episodes, noise)
         roll = rollout.unroll(env, agent, state0, key_roll, horizon)
         per = dict(score(roll, episodes), **rollout.episode_stats(roll))
-        per.update(loc_activity(roll.transitions))
+        per.update(loc_activity(roll, window))
         return per, roll
 
     def evaluate_agent(agent, episodes, key, noise: NoiseParams | None = None,

@@ -58,7 +58,9 @@ def loc_summary(m: dict) -> dict:
     ``m["stagnant_steps"]``, ``m["loc_steps"]`` and ``m["success"]`` (arrays of one shape;
     rl/evaluation.py, ``loc_activity``): the percent of episodes with at least one
     stagnant step and with at least one LOC step, the mean of each count per episode, and
-    the SR of the episodes where LOC acted and of the others (None where there are none)."""
+    the SR of the episodes where LOC acted and of the others (None where there are none),
+    and, where ``m`` has them, the mean of ``m["loc_still_steps"]``: LOC steps after Δ
+    actions without a horizontal move (standing still, not flying a loop)."""
     stag = np.asarray(m["stagnant_steps"], np.float64)
     act = np.asarray(m["loc_steps"], np.float64)
     fired = act > 0
@@ -66,6 +68,9 @@ def loc_summary(m: dict) -> dict:
             "loc_episodes": round(100.0 * float(fired.mean()), 2),
             "stagnant_steps": round(float(stag.mean()), 3),
             "loc_steps": round(float(act.mean()), 3),
+            # LOC steps after Δ actions without a horizontal move (None if not counted)
+            "loc_still_steps": (round(float(np.mean(m["loc_still_steps"])), 3)
+                                if "loc_still_steps" in m else None),
             "sr_loc": _sr_where(m["success"], fired), "sr_no_loc": _sr_where(m["success"], ~fired)}
 
 
@@ -170,6 +175,7 @@ def markdown(res: dict, name_a: str, name_b: str, split: str) -> str:
     tables = (("loc", "LOC activity", (
                   ("stagnant_episodes", "stagnant episodes %"), ("loc_episodes", "LOC episodes %"),
                   ("stagnant_steps", "stagnant steps / ep."), ("loc_steps", "LOC steps / ep."),
+                  ("loc_still_steps", "of them standing still"),
                   ("sr_loc", "SR where LOC acted"), ("sr_no_loc", "SR elsewhere"))),
               ("deadlock", f"Stuck against a wall ({DEADLOCK_RUN}+ blocked moves in a row)", (
                   ("deadlocked_episodes", "deadlocked episodes %"),
