@@ -791,24 +791,6 @@ _PRESETS: dict[str, TrainConfig] = {
         eval=EvalConfig(episodes=256, oracle_row=True),
         log_every=50, eval_every=250, checkpoint_every=500,
     ),
-    # The paper's sweeps on one GPU (experiments.sweep ablation|ladder|loo --preset sweep):
-    # `full`'s model, views, perception and batch shapes at half its BC updates (500, the
-    # schedule over them) and half its GRPO iterations (30), so that the ablation sweep's 7
-    # BC and 4 GRPO rows of three seeds fit #23's 25 GPU-minutes. At `full` a BC row of
-    # three seeds kept an H100 94-99 % busy for about 250 s and the whole ablation came to
-    # about 57 minutes (docs/PERFORMANCE.md, "The second card run"). Its full-method SR
-    # against `full`'s: docs/RESULTS.md.
-    "sweep": TrainConfig(
-        env=EnvConfig(camera=CameraConfig(width=64, height=64), task=OPENFLY_TASK),
-        model=ModelConfig(d_h=128, history=16, max_nodes=96),
-        clip=ClipConfig(steps=1000, batch=256, pretrained="full"),
-        detect=DetectConfig(steps=1500, batch=128, episodes=256, pretrained="full"),
-        bc=BCConfig(steps=500, batch=128, lr=2e-3, horizon=40, image_sigma=0.1),
-        grpo=GRPOConfig(iterations=30, episodes_per_iter=32, group_size=8, epochs=2,
-                        minibatches=2, lr=1e-4, horizon=60),
-        eval=EvalConfig(episodes=256),
-        log_every=50, eval_every=250, checkpoint_every=500,
-    ),
     # Tiny end-to-end configuration for the tests (compiles in about a minute on CPU).
     # Its 4 BC steps are the first 4 updates of a 200-step schedule (still warming up, from
     # lr/10), the schedule tests/test_train.py runs in full with the same trainer.
@@ -877,6 +859,20 @@ _PRESETS: dict[str, TrainConfig] = {
         log_every=1, eval_every=2, checkpoint_every=2, path_reward="episode",
     ),
 }
+
+# The paper's sweeps on one GPU (experiments.sweep ablation|ladder|loo --preset sweep):
+# `full`'s model, views, perception and batch shapes at half its BC updates (500, the
+# schedule over them) and half its GRPO iterations (30), so that the ablation sweep's 7
+# BC and 4 GRPO rows of three seeds fit #23's 25 GPU-minutes. At `full` a BC row of
+# three seeds kept an H100 94-99 % busy for about 250 s and the whole ablation came to
+# about 57 minutes (docs/PERFORMANCE.md, "The second card run"). Measured on one H100
+# (three seeds, --workers 2): 24 min 30 s, but the full method's val_unseen SR 41.8 % is
+# 11.6 points below `full`'s ladder, every BC row about 10 below: half the BC updates is
+# too few at this size (docs/RESULTS.md, "The ablation at the `sweep` preset").
+_FULL = _PRESETS["full"]
+_PRESETS["sweep"] = dataclasses.replace(
+    _FULL, bc=dataclasses.replace(_FULL.bc, steps=500),
+    grpo=dataclasses.replace(_FULL.grpo, iterations=30), eval=EvalConfig(episodes=256))
 
 PRESET_NAMES = tuple(_PRESETS)
 
