@@ -763,8 +763,9 @@ _PRESETS: dict[str, TrainConfig] = {
         # BC's peak learning rate 2e-3 (3e-3 before): over seeds 0-7 on one H200 +1.4 / +2.2
         # / +1.0 points of BC SR (val_unseen / test / val_seen), positive on 17 of 24
         # seed-splits; seeds 0-2 on machine E gave val_unseen SR 24.5 % after GRPO (21.9-26.6)
-        # and 29.2 % for BC (25.0-32.8), against 21.4 and 25.0 at 3e-3 (docs/RESULTS.md,
-        # "`quick` with BC's learning rate 2e-3").
+        # and 29.2 % for BC (25.0-32.8), against 21.4 and 25.0 at 3e-3; seeds 3 and 4 gave
+        # 14.1 and 25.0 % (BC 18.8, 25.0), so over seeds 0-4 22.5 % after GRPO, 26.3 % BC
+        # (docs/RESULTS.md, "`quick` with BC's learning rate 2e-3").
         bc=BCConfig(steps=875, batch=8, lr=2e-3, horizon=32, replay="recurrent",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=8, episodes_per_iter=4, group_size=4, epochs=2,
