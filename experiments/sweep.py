@@ -9,8 +9,9 @@
 ladder: Baseline -> + semantic enhancement -> + DTA -> + sparse grounding -> + LOC (BC)
 -> + GRPO (Table 4). loo: full, full - DTA, full - LOC, DTA -> mean of history (BC, then
 GRPO from it, each reported). ablation: the ladder and the loo rows in one run, the loo rows
-that are ladder rows trained once (7 BC and 4 GRPO rows). reward: one BC policy, then basic GRPO (goal/stop only), + semantic, +
-progress, + path compliance and the full composite, all in one compiled GRPO program.
+that are ladder rows trained once (7 BC and 4 GRPO rows). reward: one BC policy, then
+basic GRPO (goal/stop only), + semantic, + progress, + path compliance and the full
+composite, all in one compiled GRPO program.
 robust: a trained run (a sweep run directory, or a main-job run directory) under image
 noise, pose drift and detector miss / label noise, every level in one compiled evaluation.
 

@@ -13,7 +13,7 @@ only model differences between rows; everything else comes from the preset.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from s2d_jax.configs import NoiseParams, RewardParams
 
@@ -132,6 +132,8 @@ LADDER = Sweep("ladder", "Cumulative ablation (paper Table 4)", (
 # ("full_bc" is the ladder's "loc", "no_loc_bc" its "sparse", "full" its "full") are
 # shared by fingerprint: `--reuse` copies them, and the `ablation` sweep trains them once.
 _NO_DTA = (("dta", False), ("history_agg", "none"))
+_NO_LOC = (("loc", False),)
+_MEAN_HISTORY = (("dta", False),)
 _LOO_NOTE = ("Every row is BC then GRPO at the same budget; each BC policy is reported "
              "beside its GRPO row. 'Full - DTA' keeps the sparse grounding branch (its key "
              "frames still ranked by the relevance weights) and drops the weighted history "
@@ -143,11 +145,11 @@ LOO = Sweep("loo", "Leave-one-out and history alternatives (paper Section 4)", (
     Variant("no_dta_bc", "Full - DTA, BC only", _NO_DTA),
     Variant("no_dta", "Full - DTA (no history aggregation)", _NO_DTA, bc=False, grpo=True,
             bc_from="no_dta_bc", paper=_paper(sr=46.74)),
-    Variant("no_loc_bc", "Full - LOC, BC only", (("loc", False),)),
-    Variant("no_loc", "Full - LOC", (("loc", False),), bc=False, grpo=True,
-            bc_from="no_loc_bc", paper=_paper(sr=50.90)),
-    Variant("mean_history_bc", "DTA -> mean of history, BC only", (("dta", False),)),
-    Variant("mean_history", "DTA -> mean of history", (("dta", False),), bc=False, grpo=True,
+    Variant("no_loc_bc", "Full - LOC, BC only", _NO_LOC),
+    Variant("no_loc", "Full - LOC", _NO_LOC, bc=False, grpo=True, bc_from="no_loc_bc",
+            paper=_paper(sr=50.90)),
+    Variant("mean_history_bc", "DTA -> mean of history, BC only", _MEAN_HISTORY),
+    Variant("mean_history", "DTA -> mean of history", _MEAN_HISTORY, bc=False, grpo=True,
             bc_from="mean_history_bc", paper=_paper(sr=55.43)),
 ), note=_LOO_NOTE)
 
@@ -157,8 +159,7 @@ LOO = Sweep("loo", "Leave-one-out and history alternatives (paper Section 4)", (
 _LADDER_ROWS = {"full_bc": "loc", "no_loc_bc": "sparse", "full": "full"}
 ABLATION = Sweep("ablation", "Cumulative ablation (paper Table 4) and leave-one-out", (
     LADDER.variants + tuple(
-        Variant(v.name, v.label, v.switches, v.bc, v.grpo,
-                _LADDER_ROWS.get(v.bc_from, v.bc_from), v.reward, v.paper)
+        replace(v, bc_from=_LADDER_ROWS.get(v.bc_from, v.bc_from))
         for v in LOO.variants if v.name not in _LADDER_ROWS)
 ), note=LADDER.note + " " + _LOO_NOTE)
 
