@@ -206,6 +206,49 @@ def test_stored_replay_matches_the_recurrent_one_at_rollout_params(base):
     assert np.abs(s[1:] - r[1:]).max() > 1e-3
 
 
+def _primitives(jaxpr, inside_scan=False, found=None):
+    """{(primitive name, inside a scan's body)} over ``jaxpr`` and every jaxpr nested in it."""
+    found = set() if found is None else found
+    for eqn in jaxpr.eqns:
+        found.add((eqn.primitive.name, inside_scan))
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", sub)  # ClosedJaxpr -> Jaxpr
+                if hasattr(inner, "eqns"):
+                    _primitives(inner, inside_scan or eqn.primitive.name == "scan", found)
+    return found
+
+
+def test_replay_perceives_all_frames_before_its_scan(base):
+    """bc.replay_logits runs each frame's perception (ψ_I's convolutions, the boxes' depth
+    sort, the grounding) for all T frames before its sequential scan, and its loss and
+    gradient are those of stepping the policy frame by frame with perception inside every
+    step (_rollout), under parameters other than the fixture's."""
+    from s2d_jax.rl import bc
+
+    policy, params, obs, _, _ = base
+    tt = 24  # past t = 10, where LOC starts firing on this trajectory
+    seq = jax.tree_util.tree_map(lambda x: x[:tt], obs)
+    other = jax.tree_util.tree_map(lambda x: x * 1.5, params)
+    labels = jnp.arange(tt) % policy.num_actions
+
+    def nll(logits):  # [tt, A] -> mean NLL of the fixed labels
+        return -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(logits), labels[:, None], 1))
+
+    batch1 = lambda tree: jax.tree_util.tree_map(lambda x: x[:, None], tree)  # [T, 1, ...]
+    replayed = lambda p: nll(bc.replay_logits(policy, p, batch1(seq))[:, 0])
+    stepped = lambda p: nll(_rollout(policy, p, seq)[2])
+    prims = _primitives(jax.make_jaxpr(replayed)(other).jaxpr)
+    for name in ("conv_general_dilated", "sort"):
+        assert (name, False) in prims and (name, True) not in prims, name
+    assert ("conv_general_dilated", True) in _primitives(jax.make_jaxpr(stepped)(other).jaxpr)
+    (l_r, g_r), (l_s, g_s) = (_jit(jax.value_and_grad(f))(other) for f in (replayed, stepped))
+    np.testing.assert_allclose(float(l_r), float(l_s), rtol=1e-5)
+    assert float(l_s) > 0.5  # a real loss: not saturated at 0
+    # float32 sums in another order: a few of 10^5 entries differ by up to 9e-6
+    chex.assert_trees_all_close(g_r, g_s, rtol=1e-3, atol=1e-5)
+
+
 def test_truncated_replay_from_a_recorded_carry(base):
     """bc.replay_from, started at step k from the carry recorded before it (its instruction
     encoding recomputed by bc.with_instruction), reproduces the rollout's logits from k on

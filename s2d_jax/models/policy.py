@@ -75,10 +75,13 @@ class S2DNet(nn.Module):
         """tokens [N], mask [N] -> (H_tok [N, d], ē [d])."""
         return self.text(tokens, mask.astype(bool))
 
-    def step(self, carry: PolicyCarry, obs: Observation, view=None):
+    def perceive(self, obs: Observation, e_bar, view=None):
+        """The part of a step that reads no carry but the episode's instruction embedding
+        ē [d_h]: (f̂ [d_h], η [K], φ [K+M, 5], φ valid [K+M]) of the view (paper Eqs. 1-3:
+        ψ_I's features, the box geometry, the instruction-grounded fusion). A replay over
+        recorded frames computes it for all of them at once, outside its sequential scan
+        (rl/bc.py, ``replay_from``)."""
         # Named scopes label each part's kernels in profiles (experiments/profile.py).
-        c = self.model_cfg
-        e_bar = carry.instr_emb
         with jax.named_scope("vision"):
             f_base = self.vision(obs.rgb)
         k = obs.proposals.box.shape[0]
@@ -87,6 +90,15 @@ class S2DNet(nn.Module):
         with jax.named_scope("grounding"):
             f_hat, eta = self.grounding(f_base, e_bar, obs.proposals.desc, phi[:k], phi_ok[:k],
                                         obs.proposals.valid.astype(bool))
+        return f_hat, eta, phi, phi_ok
+
+    def step(self, carry: PolicyCarry, obs: Observation, view=None, perceived=None):
+        c = self.model_cfg
+        e_bar = carry.instr_emb
+        k = obs.proposals.box.shape[0]
+        if perceived is None:
+            perceived = self.perceive(obs, e_bar, view)
+        f_hat, eta, phi, phi_ok = perceived
         with jax.named_scope("graph_update"):
             spec = self.spec
             graph, f_idx, f_new = topo.update_graph(
@@ -188,13 +200,24 @@ class S2DPolicy:
                                     method=S2DNet.encode_instruction)
         return empty_carry(self.model_cfg, obs, tok, e_bar)
 
-    def step(self, params, carry: PolicyCarry, obs: Observation, view=None):
+    def perceive(self, params, obs: Observation, instr_emb, view=None):
+        """-> (f̂ [d_h], η [K], φ [K+M, 5], φ valid [K+M]) of one view under the instruction
+        embedding ``instr_emb`` [d_h] (``S2DNet.perceive``): what ``step`` computes from the
+        view before it reads the carry's history and graph."""
+        chex.assert_rank(obs.rgb, 3)
+        return self.net.apply({"params": params}, obs, instr_emb, view,
+                              method=S2DNet.perceive)
+
+    def step(self, params, carry: PolicyCarry, obs: Observation, view=None, perceived=None):
         """-> (carry, logits [A] float32, aux dict).
 
         ``view``: optional ``(aux["phi"], aux["phi_ok"])`` of an earlier step on the same
-        ``obs`` (``view_geometry``); the result is the same, without recomputing them."""
+        ``obs`` (``view_geometry``); the result is the same, without recomputing them.
+        ``perceived``: optional ``perceive(params, obs, carry.instr_emb, view)``, computed
+        ahead (the same result; ``view`` is then unused)."""
         chex.assert_rank(obs.rgb, 3)
-        return self.net.apply({"params": params}, carry, obs, view, method=S2DNet.step)
+        return self.net.apply({"params": params}, carry, obs, view, perceived,
+                              method=S2DNet.step)
 
 
 def make_policy(model_cfg: ModelConfig, spec: EnvSpec) -> S2DPolicy:

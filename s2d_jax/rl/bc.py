@@ -33,15 +33,27 @@ def replay_from(policy, params, carry0, obs: Observation, view=None):
     -> ``(logits [T, B, A], carry after the last step [B, ...])``, the gradient through
     every step's carry. ``view``: the rollout's ``(aux["phi"], aux["phi_ok"])``
     ``[T, B, ...]``, so the parameter-free spatial encoding is not recomputed (see
-    ``stored_logits``)."""
-    step = jax.vmap(policy.step, in_axes=(None, 0, 0, 0))
+    ``stored_logits``).
+
+    What a step computes before it reads the carry (``policy.perceive``: ψ_I's CNN, the
+    boxes' depth geometry, the grounding under the episode's ē, which no step changes) runs
+    for all T·B frames at once before the scan, as one batched call and, under the
+    gradient, one batched transpose; the scan keeps only the sequential part (graph, DTA,
+    LOC, decoder). The logits are the step-by-step ones (tests/test_policy.py); in a
+    profile of the quick preset's BC loss on 2 CPU cores the T sequential depth sorts and
+    convolutions were 23 % of its time (docs/PERFORMANCE.md)."""
+    over_b = jax.vmap(policy.perceive, in_axes=(None, 0, 0, 0))
+    perceived = jax.vmap(over_b, in_axes=(None, 0, None, 0))(params, obs, carry0.instr_emb,
+                                                              view)
+    step = jax.vmap(lambda p, c, o, q: policy.step(p, c, o, perceived=q),
+                    in_axes=(None, 0, 0, 0))
 
     def body(carry, xs):
-        obs_t, view_t = xs
-        carry, logits, _ = step(params, carry, obs_t, view_t)
+        obs_t, perceived_t = xs
+        carry, logits, _ = step(params, carry, obs_t, perceived_t)
         return carry, logits.astype(jnp.float32)
 
-    carry_end, logits = jax.lax.scan(body, carry0, (obs, view))
+    carry_end, logits = jax.lax.scan(body, carry0, (obs, perceived))
     return logits, carry_end
 
 
