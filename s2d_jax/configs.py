@@ -874,7 +874,10 @@ _PRESETS: dict[str, TrainConfig] = {
 # about 57 minutes (docs/PERFORMANCE.md, "The second card run"). Measured on one H100
 # (three seeds, --workers 2): 24 min 30 s, but the full method's val_unseen SR 41.8 % is
 # 11.6 points below `full`'s ladder, every BC row about 10 below: half the BC updates is
-# too few at this size (docs/RESULTS.md, "The ablation at the `sweep` preset").
+# too few at this size (docs/RESULTS.md, "The ablation at the `sweep` preset"). BC at
+# 1,000 x 64 (the same episodes in twice the updates) gave the full method 46.4 %, 7.0
+# below `full`, but cost 1.4x a BC row (about 35 minutes for the sweep): not adopted
+# ("The ablation with BC at 1,000 x 64").
 _FULL = _PRESETS["full"]
 _PRESETS["sweep"] = dataclasses.replace(
     _FULL, bc=dataclasses.replace(_FULL.bc, steps=500),
