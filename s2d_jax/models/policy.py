@@ -77,10 +77,11 @@ class S2DNet(nn.Module):
 
     def perceive(self, obs: Observation, e_bar, view=None):
         """The part of a step that reads no carry but the episode's instruction embedding
-        ē [d_h]: (f̂ [d_h], η [K], φ [K+M, 5], φ valid [K+M]) of the view (paper Eqs. 1-3:
-        ψ_I's features, the box geometry, the instruction-grounded fusion). A replay over
-        recorded frames computes it for all of them at once, outside its sequential scan
-        (rl/bc.py, ``replay_from``)."""
+        ē [d_h]: (f̂ [d_h], η [K], φ [K+M, 5], φ valid [K+M]) of the view (paper §3,
+        "Fine-grained semantic and spatial enhancement": f^base from ψ_I, p = φ(b, D, C)
+        of Eq. spatial_encode, the relevance η and f̂ = LN(W_g f^base + Σ η W_o [v‖p])).
+        A replay over recorded frames computes it for all of them at once, outside its
+        sequential scan (rl/bc.py, ``replay_from``)."""
         # Named scopes label each part's kernels in profiles (experiments/profile.py).
         with jax.named_scope("vision"):
             f_base = self.vision(obs.rgb)
