@@ -765,7 +765,10 @@ _PRESETS: dict[str, TrainConfig] = {
         # seed-splits; seeds 0-2 on machine E gave val_unseen SR 24.5 % after GRPO (21.9-26.6)
         # and 29.2 % for BC (25.0-32.8), against 21.4 and 25.0 at 3e-3; seeds 3 and 4 gave
         # 14.1 and 25.0 % (BC 18.8, 25.0), so over seeds 0-4 22.5 % after GRPO, 26.3 % BC
-        # (docs/RESULTS.md, "`quick` with BC's learning rate 2e-3").
+        # (docs/RESULTS.md, "`quick` with BC's learning rate 2e-3"). With the replay's
+        # perception ahead of its scan (the same loss, another float order) seeds 0-2 gave
+        # 26.5 % (20.3-31.2), BC 25.0; 1,050 steps left BC's five-seed mean at 26.2 % and
+        # took up to 9 min 41 s ("`quick` after the replay's perception moved ahead").
         bc=BCConfig(steps=875, batch=8, lr=2e-3, horizon=32, replay="recurrent",
                     inflection_weight=3.2),
         grpo=GRPOConfig(iterations=8, episodes_per_iter=4, group_size=4, epochs=2,
