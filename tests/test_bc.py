@@ -4,18 +4,30 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from s2d_jax.rl import bc
 
 
+@struct.dataclass
+class _Carry:
+    instr_emb: jnp.ndarray  # [] (the replay hands it to perceive; unused here)
+
+
 class _LogitPolicy:
-    """A stand-in policy whose logits are the recorded 'observation' times the parameter."""
+    """A stand-in policy whose logits are the recorded 'observation' times the parameter,
+    computed as its perception (what the replay runs for all frames before its scan)."""
 
     def initial_carry(self, params, obs):
-        return jnp.zeros(())
+        return _Carry(jnp.zeros(()))
 
-    def step(self, params, carry, obs, view):
-        return carry, obs["logits"] * params, None
+    def perceive(self, params, obs, instr_emb, view=None):
+        return obs["logits"] * params
+
+    def step(self, params, carry, obs, view=None, perceived=None):
+        if perceived is None:
+            perceived = self.perceive(params, obs, carry.instr_emb, view)
+        return carry, perceived, None
 
 
 def test_inflection_weights_by_hand():
